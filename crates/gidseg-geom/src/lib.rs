@@ -1,0 +1,1 @@
+//! Geometry between raw scans and the network: accumulation, voxel grids, neighbours, descriptors.

@@ -1,0 +1,162 @@
+//! `PointCloud`: the one in-memory point type, struct-of-arrays, shared by every stage.
+
+/// Semantic id of a SemanticKITTI-style packed label (low 16 bits).
+#[inline]
+pub fn semantic_id(label: u32) -> u32 {
+    label & 0xFFFF
+}
+
+/// Instance id of a SemanticKITTI-style packed label (high 16 bits).
+#[inline]
+pub fn instance_id(label: u32) -> u32 {
+    label >> 16
+}
+
+/// Packs a semantic id and an instance id the way SemanticKITTI stores them.
+#[inline]
+pub fn pack_label(semantic: u32, instance: u32) -> u32 {
+    (instance << 16) | (semantic & 0xFFFF)
+}
+
+/// A point cloud as parallel arrays: `xyz[i]`, `intensity[i]`, `rgb[i]`, `labels[i]` describe point `i`.
+///
+/// Labels are raw ids as the source file stores them (for SemanticKITTI: semantic id in the low 16 bits,
+/// instance id in the high 16); a [`crate::LabelSchema`] maps them to training classes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PointCloud {
+    pub xyz: Vec<[f32; 3]>,
+    /// Intensity / remission, by convention in [0, 1] where the format allows it.
+    pub intensity: Vec<f32>,
+    pub rgb: Option<Vec<[u8; 3]>>,
+    pub labels: Option<Vec<u32>>,
+}
+
+/// Axis-aligned bounds of the finite points of a cloud.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds {
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+}
+
+impl PointCloud {
+    pub fn with_capacity(n: usize) -> Self {
+        PointCloud { xyz: Vec::with_capacity(n), intensity: Vec::with_capacity(n), rgb: None, labels: None }
+    }
+
+    pub fn len(&self) -> usize {
+        self.xyz.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.xyz.is_empty()
+    }
+
+    /// True where all three coordinates of a point are finite.
+    pub fn is_finite(&self, i: usize) -> bool {
+        self.xyz[i].iter().all(|c| c.is_finite())
+    }
+
+    /// Number of points with a NaN or infinite coordinate.
+    pub fn count_non_finite(&self) -> usize {
+        (0..self.len()).filter(|&i| !self.is_finite(i)).count()
+    }
+
+    /// Keeps only the points selected by `keep`, in order, in every array.
+    pub fn retain_indices(&mut self, keep: &[bool]) {
+        assert_eq!(keep.len(), self.len(), "mask length must equal point count");
+        fn filter<T: Copy>(v: &mut Vec<T>, keep: &[bool]) {
+            let mut k = keep.iter();
+            v.retain(|_| *k.next().unwrap());
+        }
+        filter(&mut self.xyz, keep);
+        filter(&mut self.intensity, keep);
+        if let Some(rgb) = &mut self.rgb {
+            filter(rgb, keep);
+        }
+        if let Some(labels) = &mut self.labels {
+            filter(labels, keep);
+        }
+    }
+
+    /// Drops points with non-finite coordinates (and their attributes) and returns how many went.
+    /// Callers log the count: the standard is "counted and dropped with a warning".
+    pub fn drop_non_finite(&mut self) -> usize {
+        let keep: Vec<bool> = (0..self.len()).map(|i| self.is_finite(i)).collect();
+        let dropped = keep.iter().filter(|k| !**k).count();
+        if dropped > 0 {
+            self.retain_indices(&keep);
+        }
+        dropped
+    }
+
+    /// Bounds of the finite points; `None` when there are none.
+    pub fn bounds(&self) -> Option<Bounds> {
+        let mut it = self.xyz.iter().filter(|p| p.iter().all(|c| c.is_finite()));
+        let first = *it.next()?;
+        let mut b = Bounds { min: first, max: first };
+        for p in it {
+            for a in 0..3 {
+                b.min[a] = b.min[a].min(p[a]);
+                b.max[a] = b.max[a].max(p[a]);
+            }
+        }
+        Some(b)
+    }
+
+    /// Minimum and maximum intensity; `None` for an empty cloud.
+    pub fn intensity_range(&self) -> Option<(f32, f32)> {
+        let mut it = self.intensity.iter().copied().filter(|v| v.is_finite());
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+    }
+
+    /// Checks that every attribute array has one entry per point.
+    pub fn check_consistent(&self) -> Result<(), String> {
+        let n = self.len();
+        if self.intensity.len() != n {
+            return Err(format!("{} intensities for {n} points", self.intensity.len()));
+        }
+        if let Some(rgb) = &self.rgb
+            && rgb.len() != n
+        {
+            return Err(format!("{} colours for {n} points", rgb.len()));
+        }
+        if let Some(labels) = &self.labels
+            && labels.len() != n
+        {
+            return Err(format!("{} labels for {n} points", labels.len()));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn label_packing_round_trips() {
+        let l = pack_label(252, 17);
+        assert_eq!(semantic_id(l), 252);
+        assert_eq!(instance_id(l), 17);
+    }
+
+    #[test]
+    fn drop_non_finite_keeps_attributes_aligned() {
+        let mut c = PointCloud {
+            xyz: vec![[0.0, 0.0, 0.0], [f32::NAN, 1.0, 1.0], [2.0, 2.0, f32::INFINITY], [3.0, 3.0, 3.0]],
+            intensity: vec![0.0, 0.1, 0.2, 0.3],
+            rgb: Some(vec![[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]]),
+            labels: Some(vec![10, 11, 12, 13]),
+        };
+        assert_eq!(c.count_non_finite(), 2);
+        assert_eq!(c.drop_non_finite(), 2);
+        assert_eq!(c.xyz, vec![[0.0, 0.0, 0.0], [3.0, 3.0, 3.0]]);
+        assert_eq!(c.intensity, vec![0.0, 0.3]);
+        assert_eq!(c.rgb, Some(vec![[0, 0, 0], [3, 3, 3]]));
+        assert_eq!(c.labels, Some(vec![10, 13]));
+        let b = c.bounds().unwrap();
+        assert_eq!(b.min, [0.0, 0.0, 0.0]);
+        assert_eq!(b.max, [3.0, 3.0, 3.0]);
+    }
+}

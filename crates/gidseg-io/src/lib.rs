@@ -1,0 +1,20 @@
+//! Point-cloud file formats and label schemas: everything gidseg reads from disk or writes back.
+//!
+//! The one in-memory type is [`PointCloud`]; every reader produces it and every writer consumes it.
+//! Label ids stay *raw* (as the file stores them) until a [`LabelSchema`] maps them to training classes.
+
+pub mod atomic;
+pub mod cloud;
+pub mod error;
+pub mod format;
+pub mod kitti;
+pub mod rawbin;
+pub mod schema;
+pub mod transform;
+
+pub use atomic::write_atomic;
+pub use cloud::{PointCloud, instance_id, pack_label, semantic_id};
+pub use error::{Error, Result};
+pub use format::{Format, read_cloud, read_labels};
+pub use schema::LabelSchema;
+pub use transform::Transform;

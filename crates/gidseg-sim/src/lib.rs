@@ -1,0 +1,1 @@
+//! Procedural, labelled LiDAR sequences written in the SemanticKITTI layout.
