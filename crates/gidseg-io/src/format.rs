@@ -1,4 +1,4 @@
-//! Format detection from a file's name and the one entry point that reads any supported cloud.
+//! Format detection from a file's name and the entry points that read or write any supported cloud.
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
@@ -11,6 +11,14 @@ pub enum Format {
     RawBin { columns: usize },
     /// SemanticKITTI `.label`: one uint32 a point.
     KittiLabel,
+    /// Semantic3D `.txt`: `x y z intensity r g b` a line.
+    Semantic3dTxt,
+    /// Semantic3D `.labels`: one integer a line.
+    Semantic3dLabels,
+    /// ASPRS LAS (`.las`) or its laszip-compressed form (`.laz`); labels are the classification.
+    Las { compressed: bool },
+    /// Stanford PLY (ascii or binary); labels come from a `label`-like vertex property.
+    Ply,
 }
 
 impl Format {
@@ -24,6 +32,11 @@ impl Format {
         match ext.as_str() {
             "bin" => Ok(Format::RawBin { columns: 4 }),
             "label" => Ok(Format::KittiLabel),
+            "txt" => Ok(Format::Semantic3dTxt),
+            "labels" => Ok(Format::Semantic3dLabels),
+            "las" => Ok(Format::Las { compressed: false }),
+            "laz" => Ok(Format::Las { compressed: true }),
+            "ply" => Ok(Format::Ply),
             _ => Err(Error::format(
                 path,
                 format!("unknown point-cloud format `.{ext}` (supported: {})", Format::SUPPORTED),
@@ -32,12 +45,15 @@ impl Format {
     }
 
     pub const SUPPORTED: &'static str = ".bin (KITTI, float32 x y z remission), .pcd.bin (nuScenes, 5 columns), \
-         .label (SemanticKITTI labels)";
+         .label (SemanticKITTI labels), .txt (Semantic3D, x y z intensity r g b), .labels (Semantic3D labels), \
+         .las / .laz (ASPRS LAS, classification as label), .ply (ascii or binary PLY)";
 
     /// The schema a file of this format is read with when none is given.
     pub fn default_schema(&self) -> &'static str {
         match self {
-            Format::RawBin { .. } | Format::KittiLabel => "semantic-kitti",
+            Format::RawBin { .. } | Format::KittiLabel | Format::Ply => "semantic-kitti",
+            Format::Semantic3dTxt | Format::Semantic3dLabels => "semantic3d",
+            Format::Las { .. } => "asprs",
         }
     }
 
@@ -46,7 +62,17 @@ impl Format {
             Format::RawBin { columns: 4 } => "KITTI velodyne .bin (float32 x y z remission)".into(),
             Format::RawBin { columns } => format!("raw float32 .bin ({columns} columns)"),
             Format::KittiLabel => "SemanticKITTI .label".into(),
+            Format::Semantic3dTxt => "Semantic3D .txt (x y z intensity r g b)".into(),
+            Format::Semantic3dLabels => "Semantic3D .labels".into(),
+            Format::Las { compressed: false } => "ASPRS LAS".into(),
+            Format::Las { compressed: true } => "ASPRS LAZ (laszip-compressed LAS)".into(),
+            Format::Ply => "PLY".into(),
         }
+    }
+
+    /// True for the formats that hold only labels, to be read next to a scan.
+    pub fn is_labels_only(&self) -> bool {
+        matches!(self, Format::KittiLabel | Format::Semantic3dLabels)
     }
 }
 
@@ -54,9 +80,13 @@ impl Format {
 /// a PLY label property) come with it; separate label files are read with [`read_labels`].
 /// Non-finite points are kept: callers count them and drop them with a warning.
 pub fn read_cloud(path: &Path) -> Result<PointCloud> {
-    let cloud = match Format::detect(path)? {
+    let format = Format::detect(path)?;
+    let cloud = match format {
         Format::RawBin { columns } => crate::rawbin::read(path, columns)?,
-        Format::KittiLabel => {
+        Format::Semantic3dTxt => crate::semantic3d::read_txt(path)?,
+        Format::Las { .. } => crate::lasfile::read(path)?,
+        Format::Ply => crate::ply::read(path)?,
+        Format::KittiLabel | Format::Semantic3dLabels => {
             return Err(Error::format(path, "this is a label file: give it with --labels next to its scan"));
         }
     };
@@ -70,8 +100,157 @@ pub fn read_cloud(path: &Path) -> Result<PointCloud> {
 pub fn read_labels(path: &Path, points: usize) -> Result<Vec<u32>> {
     let labels = match Format::detect(path)? {
         Format::KittiLabel => crate::kitti::read_label_file(path)?,
+        Format::Semantic3dLabels => crate::semantic3d::read_labels(path)?,
         other => return Err(Error::format(path, format!("not a label file ({})", other.name()))),
     };
     crate::kitti::check_label_count(path, labels.len(), points)?;
     Ok(labels)
+}
+
+/// Writes a cloud in the format its extension names, atomically. Label-only formats (`.label`,
+/// `.labels`) write just the cloud's labels; `.bin` / `.pcd.bin` write no labels (they go in a `.label`).
+pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<()> {
+    check_cloud(path, cloud)?;
+    match Format::detect(path)? {
+        Format::RawBin { columns } => crate::rawbin::write(path, cloud, columns),
+        Format::KittiLabel | Format::Semantic3dLabels => match &cloud.labels {
+            Some(labels) => write_labels(path, labels),
+            None => Err(Error::labels(path, "the cloud has no labels to write")),
+        },
+        Format::Semantic3dTxt => crate::semantic3d::write_txt(path, cloud),
+        Format::Las { .. } => crate::lasfile::write(path, cloud),
+        Format::Ply => crate::ply::write(path, cloud, crate::ply::Encoding::BinaryLittleEndian),
+    }
+}
+
+/// Writes labels to a `.label` (uint32) or Semantic3D `.labels` (text) file, atomically.
+pub fn write_labels(path: &Path, labels: &[u32]) -> Result<()> {
+    match Format::detect(path)? {
+        Format::KittiLabel => crate::kitti::write_label_file(path, labels),
+        Format::Semantic3dLabels => crate::semantic3d::write_labels(path, labels),
+        other => Err(Error::format(path, format!("not a label file format ({})", other.name()))),
+    }
+}
+
+/// The writers' shared check that every attribute array has one entry a point.
+pub(crate) fn check_cloud(path: &Path, cloud: &PointCloud) -> Result<()> {
+    cloud.check_consistent().map_err(|msg| Error::format(path, format!("inconsistent cloud: {msg}")))
+}
+
+/// The readers' shared error for a file that ends before the count its header promises.
+pub(crate) fn cut_short(path: &Path, what: &str, promised: u64, found: u64, detail: &str) -> Error {
+    Error::format(path, format!("file cut short: the header promises {promised} {what}, found only {found}{detail}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detects_every_extension() {
+        let cases = [
+            ("a.bin", Format::RawBin { columns: 4 }),
+            ("a.pcd.bin", Format::RawBin { columns: 5 }),
+            ("a.label", Format::KittiLabel),
+            ("a.txt", Format::Semantic3dTxt),
+            ("a.labels", Format::Semantic3dLabels),
+            ("a.LAS", Format::Las { compressed: false }),
+            ("a.laz", Format::Las { compressed: true }),
+            ("a.ply", Format::Ply),
+        ];
+        for (name, want) in cases {
+            assert_eq!(Format::detect(Path::new(name)).unwrap(), want, "{name}");
+        }
+        let err = Format::detect(Path::new("a.xyz")).unwrap_err().to_string();
+        assert!(err.contains("a.xyz") && err.contains(".ply"), "{err}");
+    }
+
+    #[test]
+    fn default_schemas() {
+        assert_eq!(Format::Semantic3dTxt.default_schema(), "semantic3d");
+        assert_eq!(Format::Semantic3dLabels.default_schema(), "semantic3d");
+        assert_eq!(Format::Las { compressed: true }.default_schema(), "asprs");
+        assert_eq!(Format::Ply.default_schema(), "semantic-kitti");
+        for name in ["semantic3d", "asprs", "semantic-kitti"] {
+            crate::LabelSchema::load(name).unwrap();
+        }
+    }
+
+    fn labelled() -> PointCloud {
+        PointCloud {
+            xyz: vec![[1.0, 2.0, 3.0], [-1.5, 0.25, 8.0]],
+            intensity: vec![0.5, 0.25],
+            rgb: Some(vec![[1, 2, 3], [250, 128, 0]]),
+            labels: Some(vec![2, 6]),
+        }
+    }
+
+    #[test]
+    fn write_cloud_then_read_cloud_for_every_cloud_format() {
+        let dir = tempfile::tempdir().unwrap();
+        let cloud = labelled();
+        for name in ["c.txt", "c.las", "c.laz", "c.ply", "c.bin", "c.pcd.bin"] {
+            let p = dir.path().join(name);
+            write_cloud(&p, &cloud).unwrap();
+            let back = read_cloud(&p).unwrap();
+            assert_eq!(back.len(), 2, "{name}");
+            for (a, b) in back.xyz.iter().zip(&cloud.xyz) {
+                for k in 0..3 {
+                    assert!((a[k] - b[k]).abs() < 1e-3, "{name}: {a:?} vs {b:?}");
+                }
+            }
+            if matches!(Format::detect(&p).unwrap(), Format::Las { .. } | Format::Ply) {
+                assert_eq!(back.labels, cloud.labels, "{name}");
+            }
+        }
+    }
+
+    #[test]
+    fn write_labels_then_read_labels() {
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["p.label", "p.labels"] {
+            let p = dir.path().join(name);
+            write_cloud(&p, &labelled()).unwrap();
+            assert_eq!(read_labels(&p, 2).unwrap(), vec![2, 6], "{name}");
+            let err = read_labels(&p, 3).unwrap_err().to_string();
+            assert!(err.contains(name) && err.contains("2 labels for a scan of 3 points"), "{err}");
+        }
+        let mut unlabelled = labelled();
+        unlabelled.labels = None;
+        let err = write_cloud(&dir.path().join("u.labels"), &unlabelled).unwrap_err().to_string();
+        assert!(err.contains("u.labels") && err.contains("no labels"), "{err}");
+        let err = read_cloud(&dir.path().join("p.labels")).unwrap_err().to_string();
+        assert!(err.contains("label file"), "{err}");
+    }
+
+    #[test]
+    fn empty_files_are_errors_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["e.txt", "e.las", "e.laz", "e.ply", "e.bin", "e.labels", "e.label"] {
+            let p = dir.path().join(name);
+            std::fs::write(&p, b"").unwrap();
+            let err = if Format::detect(&p).unwrap().is_labels_only() {
+                read_labels(&p, 1).unwrap_err()
+            } else {
+                read_cloud(&p).unwrap_err()
+            };
+            let err = err.to_string();
+            assert!(err.contains(name) && err.contains("empty file"), "{name}: {err}");
+        }
+        // Blank lines are no points either.
+        std::fs::write(dir.path().join("blank.txt"), "\n \n").unwrap();
+        let err = read_cloud(&dir.path().join("blank.txt")).unwrap_err().to_string();
+        assert!(err.contains("blank.txt") && err.contains("no points"), "{err}");
+    }
+
+    #[test]
+    fn writers_refuse_an_inconsistent_cloud() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = labelled();
+        c.intensity.pop();
+        for name in ["c.txt", "c.las", "c.ply"] {
+            let err = write_cloud(&dir.path().join(name), &c).unwrap_err().to_string();
+            assert!(err.contains(name) && err.contains("1 intensities for 2 points"), "{err}");
+        }
+    }
 }

@@ -8,13 +8,16 @@ pub mod cloud;
 pub mod error;
 pub mod format;
 pub mod kitti;
+pub mod lasfile;
+pub mod ply;
 pub mod rawbin;
 pub mod schema;
+pub mod semantic3d;
 pub mod transform;
 
 pub use atomic::write_atomic;
 pub use cloud::{PointCloud, instance_id, pack_label, semantic_id};
 pub use error::{Error, Result};
-pub use format::{Format, read_cloud, read_labels};
+pub use format::{Format, read_cloud, read_labels, write_cloud, write_labels};
 pub use schema::LabelSchema;
 pub use transform::Transform;

@@ -1,0 +1,439 @@
+//! ASPRS LAS and laszip-compressed LAZ through the `las` crate: xyz, intensity, RGB and the classification.
+//!
+//! Reading: intensity u16 -> [0, 1] by /65535; colour, where the point format has it, to 8 bits (files
+//! that store 16-bit colour are shifted down, files that store 0-255 in the u16 are kept); the ASPRS
+//! classification code becomes the raw label. Coordinates are f64 in the file and f32 in a [`PointCloud`]:
+//! projected coordinates of ~10^6 m keep only ~0.1 m there (a limitation of the cloud type, not of LAS).
+//!
+//! Writing: scale 0.001 (mm, finer than any LiDAR's accuracy) with offsets at the cloud's minimum, one
+//! return a pulse. LAS 1.2 point format 0 (2 with colour) while every label fits the legacy 5-bit
+//! classification, else LAS 1.4 format 6 (7 with colour). `.laz` paths are compressed.
+
+use crate::cloud::PointCloud;
+use crate::error::{Error, Result};
+use las::point::Format as PointFormat;
+use las::raw::point::{Flags, ScanAngle};
+use las::{Builder, Color, PointDataBuilder, Reader, Transform, Vector, Writer};
+use std::fs::File;
+use std::io::{BufReader, Cursor, Read, Seek, SeekFrom, Write};
+use std::path::Path;
+
+/// Points decoded a batch; bounds the decode buffer however large the file.
+const BATCH: u64 = 1 << 16;
+/// The scale written for x, y and z.
+pub const SCALE: f64 = 0.001;
+
+fn las_error(path: &Path, context: &str, e: las::Error) -> Error {
+    Error::format(path, format!("{context}: {e}"))
+}
+
+/// True where the `las` (or `laz`) error is the file ending early.
+fn is_eof(e: &las::Error) -> bool {
+    let io = match e {
+        las::Error::Io(io) => io,
+        las::Error::LasZipError(laz::LasZipError::IoError(io)) => io,
+        _ => return false,
+    };
+    io.kind() == std::io::ErrorKind::UnexpectedEof
+}
+
+/// Fails early where a header's sizes do not fit the file. `las` and `laz` trust them, and allocate from
+/// them: a corrupt 4-byte LAZ chunk count alone makes `laz` ask for 64 GiB and abort the process.
+/// Returns the number of points the header promises.
+fn preflight(path: &Path, file: &mut File, file_len: u64) -> Result<u64> {
+    if file_len == 0 {
+        return Err(Error::format(path, "empty file: not a LAS file"));
+    }
+    let eof = |what: &str| {
+        Error::format(path, format!("file cut short: its {file_len} bytes end before the {what} is complete"))
+    };
+    let raw = las::raw::Header::read_from(&mut *file).map_err(|e| metadata_error(path, file_len, e))?;
+    // As `las` counts: the legacy field unless it is zero.
+    let promised = match raw.number_of_point_records {
+        0 => raw.large_file.map_or(0, |l| l.number_of_point_records),
+        n => u64::from(n),
+    };
+    let start = u64::from(raw.offset_to_point_data);
+    let record = u64::from(raw.point_data_record_length);
+    let Some(end) = promised.checked_mul(record).and_then(|b| b.checked_add(start)) else {
+        return Err(Error::format(path, format!("corrupt header: {promised} points of {record} bytes")));
+    };
+    let compressed = raw.point_data_record_format & 0x80 != 0;
+    if !compressed && end > file_len {
+        // An uncompressed file's size tells exactly how many records it holds.
+        let held = file_len.saturating_sub(start) / record.max(1);
+        let detail = format!(" ({record}-byte records from byte {start}, file size {file_len} bytes)");
+        return Err(crate::format::cut_short(path, "points", promised, held, &detail));
+    }
+    let mut word = [0u8; 8];
+    let mut read_at = |at: u64, len: usize| -> Option<u64> {
+        file.seek(SeekFrom::Start(at)).ok()?;
+        file.read_exact(&mut word[..len]).ok()?;
+        word[len..].fill(0);
+        Some(u64::from_le_bytes(word))
+    };
+    if let Some(evlr) = raw.evlr.filter(|e| e.start_of_first_evlr > 0 && e.number_of_evlrs > 0) {
+        // `las` reads the first EVLR: a 60-byte header whose bytes 20..28 give the data length.
+        let first = evlr.start_of_first_evlr;
+        let len = read_at(first.saturating_add(20), 8).ok_or_else(|| eof("extended VLR"))?;
+        if first.saturating_add(60).saturating_add(len) > file_len {
+            return Err(eof("extended VLR"));
+        }
+    }
+    if compressed {
+        // The LAZ data starts with the chunk table's offset; a writer that could not seek back puts it last.
+        // The offset is signed: -1 (or anything not past `start`) means "look at the end".
+        let past_start = |t: u64| t as i64 > start as i64;
+        let mut table = read_at(start, 8).ok_or_else(|| eof("LAZ chunk table offset"))?;
+        if !past_start(table) {
+            table = read_at(file_len.saturating_sub(8), 8).unwrap_or(0);
+        }
+        if past_start(table) {
+            let chunks = read_at(table.saturating_add(4), 4).ok_or_else(|| eof("LAZ chunk table"))?;
+            // Each chunk starts with at least a 4-byte decoder state, between the offset and the table.
+            if chunks > (table - start) / 4 {
+                return Err(Error::format(path, format!("corrupt LAZ chunk table: {chunks} chunks at byte {table}")));
+            }
+        }
+        // `laz` splits each point by its item sizes without checking that they add up to the record.
+        file.seek(SeekFrom::Start(0)).map_err(|e| Error::io(path, e))?;
+        let header = las::Header::new(&mut *file).map_err(|e| metadata_error(path, file_len, e))?;
+        let vlr = header.laz_vlr().map_err(|e| las_error(path, "LAZ", e))?;
+        let items: u64 = vlr.items().iter().map(|i| u64::from(i.size())).sum();
+        if items != record {
+            return Err(Error::format(path, format!("corrupt LAZ: items of {items} bytes for {record}-byte points")));
+        }
+    }
+    file.seek(SeekFrom::Start(0)).map_err(|e| Error::io(path, e))?;
+    Ok(promised)
+}
+
+/// The error for a file whose LAS metadata (header, VLRs, EVLRs, LAZ chunk table) cannot be read.
+fn metadata_error(path: &Path, file_len: u64, e: las::Error) -> Error {
+    if is_eof(&e) {
+        Error::format(path, format!("file cut short: its {file_len} bytes end before the LAS metadata is complete"))
+    } else {
+        las_error(path, "not a readable LAS/LAZ file", e)
+    }
+}
+
+/// Reads a `.las` or `.laz` file (compression is read from the header, not the name).
+pub fn read(path: &Path) -> Result<PointCloud> {
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    let promised = preflight(path, &mut file, file_len)?;
+    let mut reader =
+        Reader::new(BufReader::with_capacity(1 << 20, file)).map_err(|e| metadata_error(path, file_len, e))?;
+    let header = reader.header();
+    if header.number_of_points() != promised {
+        return Err(Error::format(path, "inconsistent LAS point counts"));
+    }
+    let format = *header.point_format();
+    // Never trust the header's count for allocation; uncompressed files were checked against their size.
+    let capacity = if format.is_compressed { promised.min(file_len / 2) } else { promised } as usize;
+    let mut cloud = PointCloud::with_capacity(capacity);
+    let mut labels = Vec::with_capacity(capacity);
+    let mut rgb16: Vec<[u16; 3]> = Vec::new();
+    let mut pd = PointDataBuilder::new().for_header(header).build();
+    let mut done = 0u64;
+    while done < promised {
+        let got = reader.fill_points(BATCH.min(promised - done), &mut pd).map_err(|e| {
+            if is_eof(&e) {
+                crate::format::cut_short(path, "points", promised, done, &format!(" before the data ended ({e})"))
+            } else {
+                las_error(path, &format!("corrupt point data after {done} of {promised} points"), e)
+            }
+        })?;
+        if got == 0 {
+            return Err(crate::format::cut_short(path, "points", promised, done, ""));
+        }
+        cloud.xyz.extend(pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| [x as f32, y as f32, z as f32]));
+        cloud.intensity.extend(pd.intensity().map(|i| f32::from(i) / 65535.0));
+        labels.extend(pd.classification().map(u32::from));
+        if let Some(colours) = pd.rgb() {
+            rgb16.extend(colours.map(|(r, g, b)| [r, g, b]));
+        }
+        done += got;
+    }
+    if format.has_color {
+        // The spec says 16-bit colour, but many writers store 0-255: only scale when something exceeds 255.
+        let shift = if rgb16.iter().flatten().any(|&c| c > 255) { 8 } else { 0 };
+        cloud.rgb = Some(rgb16.iter().map(|c| c.map(|v| (v >> shift) as u8)).collect());
+    }
+    cloud.labels = Some(labels);
+    Ok(cloud)
+}
+
+/// Writes a cloud as LAS, or LAZ when the path ends in `.laz`, atomically. Labels become the
+/// classification (0 where the cloud has none); a label above 255 or a non-finite point is an error.
+pub fn write(path: &Path, cloud: &PointCloud) -> Result<()> {
+    let compressed = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("laz"));
+    let bytes = encode(path, cloud, compressed)?;
+    crate::write_atomic(path, |w| w.write_all(&bytes))
+}
+
+/// Encodes a cloud as the bytes of a LAS (or LAZ) file; `path` only names the target in errors.
+pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u8>> {
+    crate::format::check_cloud(path, cloud)?;
+    if let Some(i) = (0..cloud.len()).find(|&i| !cloud.is_finite(i)) {
+        return Err(Error::format(
+            path,
+            format!("point {i} has a non-finite coordinate {:?}, which LAS cannot store", cloud.xyz[i]),
+        ));
+    }
+    let labels = cloud.labels.as_deref();
+    if let Some((i, l)) = labels.into_iter().flatten().enumerate().find(|(_, l)| **l > 255) {
+        return Err(Error::labels(
+            path,
+            format!("point {i}: label {l} does not fit a LAS classification (0-255); map it to ASPRS codes first"),
+        ));
+    }
+    // Legacy formats hold 5-bit classes and at most u32::MAX points; anything beyond needs LAS 1.4.
+    let extended = labels.into_iter().flatten().any(|&l| l > 31) || cloud.len() as u64 > u64::from(u32::MAX);
+    let has_colour = cloud.rgb.is_some();
+    let mut format = PointFormat::new(match (extended, has_colour) {
+        (false, false) => 0,
+        (false, true) => 2,
+        (true, false) => 6,
+        (true, true) => 7,
+    })
+    .map_err(|e| las_error(path, "point format", e))?;
+    format.is_compressed = compressed;
+
+    let bounds = cloud.bounds().unwrap_or(crate::cloud::Bounds { min: [0.0; 3], max: [0.0; 3] });
+    let axis = |a: usize| -> Result<Transform> {
+        let extent = (f64::from(bounds.max[a]) - f64::from(bounds.min[a])) / SCALE;
+        if extent >= f64::from(i32::MAX) {
+            return Err(Error::format(path, format!("extent {extent:.0} mm on axis {a} is too large for LAS at 1 mm")));
+        }
+        Ok(Transform { scale: SCALE, offset: f64::from(bounds.min[a]) })
+    };
+    let transforms = Vector { x: axis(0)?, y: axis(1)?, z: axis(2)? };
+
+    let mut bytes = Vec::with_capacity(cloud.len() * usize::from(format.len()));
+    for i in 0..cloud.len() {
+        let q = |a: usize| ((f64::from(cloud.xyz[i][a]) - f64::from(bounds.min[a])) / SCALE).round() as i32;
+        let class = labels.map_or(0, |l| l[i] as u8);
+        // Return 1 of 1: readers treat return number 0 as invalid.
+        let (flags, scan_angle) = if extended {
+            (Flags::ThreeByte(0x11, 0, class), ScanAngle::Scaled(0))
+        } else {
+            (Flags::TwoByte(0x09, class), ScanAngle::Rank(0))
+        };
+        let v = cloud.intensity[i];
+        let raw = las::raw::Point {
+            x: q(0),
+            y: q(1),
+            z: q(2),
+            intensity: if v.is_nan() { 0 } else { (v.clamp(0.0, 1.0) * 65535.0).round() as u16 },
+            flags,
+            scan_angle,
+            gps_time: extended.then_some(0.0),
+            // u8 -> u16 by * 257 spans the full 16-bit range, as the spec asks.
+            color: cloud.rgb.as_ref().map(|c| {
+                let [r, g, b] = c[i].map(|v| u16::from(v) * 257);
+                Color::new(r, g, b)
+            }),
+            ..Default::default()
+        };
+        raw.write_to(&mut bytes, &format).map_err(|e| las_error(path, &format!("point {i}"), e))?;
+    }
+
+    let mut builder = Builder::from((1, if extended { 4 } else { 2 }));
+    builder.point_format = format;
+    builder.transforms = transforms;
+    builder.generating_software = "gidseg".into();
+    let header = builder.into_header().map_err(|e| las_error(path, "LAS header", e))?;
+    let points = PointDataBuilder::new()
+        .with_format(format)
+        .with_transforms(transforms)
+        .build_from_bytes(bytes)
+        .map_err(|e| las_error(path, "LAS points", e))?;
+    let mut writer = Writer::new(Cursor::new(Vec::new()), header).map_err(|e| las_error(path, "LAS writer", e))?;
+    writer.write_points(&points).map_err(|e| las_error(path, "writing LAS points", e))?;
+    let out = writer.into_inner().map_err(|e| las_error(path, "finishing the LAS file", e))?;
+    Ok(out.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(labels: Vec<u32>, rgb: bool) -> PointCloud {
+        let n = labels.len();
+        PointCloud {
+            xyz: (0..n).map(|i| [i as f32 * 1.5 - 3.0, 100.25 + i as f32, -7.125 * i as f32]).collect(),
+            intensity: (0..n).map(|i| i as f32 / n as f32).collect(),
+            rgb: rgb.then(|| (0..n).map(|i| [i as u8, 255 - i as u8, 7]).collect()),
+            labels: Some(labels),
+        }
+    }
+
+    fn assert_close(a: &PointCloud, b: &PointCloud) {
+        assert_eq!(a.len(), b.len());
+        for (p, q) in a.xyz.iter().zip(&b.xyz) {
+            for k in 0..3 {
+                assert!((p[k] - q[k]).abs() <= 0.0006, "{p:?} vs {q:?}");
+            }
+        }
+        for (p, q) in a.intensity.iter().zip(&b.intensity) {
+            assert!((p - q).abs() <= 1.0 / 65535.0, "{p} vs {q}");
+        }
+        assert_eq!(a.rgb, b.rgb);
+        assert_eq!(a.labels, b.labels);
+    }
+
+    #[test]
+    fn round_trip_las_and_laz_with_colour_and_labels() {
+        let dir = tempfile::tempdir().unwrap();
+        // 12 (overlap) is refused by las::Point but is a valid byte: it must survive.
+        let cloud = sample(vec![0, 1, 2, 6, 12, 31, 9], true);
+        for name in ["c.las", "c.laz"] {
+            let p = dir.path().join(name);
+            write(&p, &cloud).unwrap();
+            let r = Reader::from_path(&p).unwrap();
+            assert_eq!(r.header().point_format().to_u8().unwrap(), 2, "{name}");
+            assert_eq!(r.header().point_format().is_compressed, name.ends_with(".laz"));
+            assert_eq!(r.header().transforms().x.scale, SCALE);
+            assert_eq!(r.header().transforms().x.offset, -3.0);
+            assert_close(&read(&p).unwrap(), &cloud);
+        }
+    }
+
+    #[test]
+    fn labels_above_31_use_las_1_4_and_no_colour_is_format_6() {
+        let dir = tempfile::tempdir().unwrap();
+        let cloud = sample(vec![64, 255, 2], false);
+        let p = dir.path().join("e.las");
+        write(&p, &cloud).unwrap();
+        let mut r = Reader::from_path(&p).unwrap();
+        assert_eq!(r.header().version(), las::Version::new(1, 4));
+        assert_eq!(r.header().point_format().to_u8().unwrap(), 6);
+        let pts = r.read_all().unwrap();
+        let first = pts.points().next().unwrap().unwrap();
+        assert_eq!((first.return_number, first.number_of_returns), (1, 1));
+        assert_close(&read(&p).unwrap(), &cloud);
+    }
+
+    #[test]
+    fn unlabelled_cloud_writes_class_zero() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cloud = sample(vec![1, 2], false);
+        cloud.labels = None;
+        let p = dir.path().join("u.las");
+        write(&p, &cloud).unwrap();
+        assert_eq!(read(&p).unwrap().labels, Some(vec![0, 0]));
+    }
+
+    #[test]
+    fn label_too_large_for_las_is_an_error() {
+        let err = encode(Path::new("big.las"), &sample(vec![1, 256], false), false).unwrap_err().to_string();
+        assert!(err.contains("big.las") && err.contains("point 1: label 256"), "{err}");
+    }
+
+    #[test]
+    fn non_finite_point_is_an_error() {
+        let mut cloud = sample(vec![1, 2], false);
+        cloud.xyz[1][2] = f32::NAN;
+        let err = encode(Path::new("nan.las"), &cloud, false).unwrap_err().to_string();
+        assert!(err.contains("nan.las") && err.contains("point 1"), "{err}");
+    }
+
+    fn truncated_errors(name: &str, cloud: &PointCloud, cuts: &[usize]) {
+        let dir = tempfile::tempdir().unwrap();
+        let full = encode(Path::new(name), cloud, name.ends_with(".laz")).unwrap();
+        for &cut in cuts {
+            let p = dir.path().join(name);
+            std::fs::write(&p, &full[..cut.min(full.len() - 1)]).unwrap();
+            let err = read(&p).expect_err(&format!("cut at {cut}")).to_string();
+            assert!(err.contains(name), "{err}");
+        }
+    }
+
+    #[test]
+    fn truncated_las_is_an_error() {
+        let cloud = sample((0..500).map(|i| i % 20).collect(), true);
+        truncated_errors("t.las", &cloud, &[0, 10, 200, 227, 300, 5000, 12000, 13000]);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("cut.las");
+        let full = encode(&p, &cloud, false).unwrap();
+        std::fs::write(&p, &full[..full.len() - 30]).unwrap();
+        let err = read(&p).unwrap_err().to_string();
+        assert!(err.contains("cut.las") && err.contains("promises 500 points, found only 498"), "{err}");
+    }
+
+    #[test]
+    fn truncated_laz_is_an_error() {
+        let cloud = sample((0..500).map(|i| i % 20).collect(), true);
+        truncated_errors("t.laz", &cloud, &[0, 10, 200, 300, 400, 1000, 2000, 3000, 4000]);
+    }
+
+    #[test]
+    fn corrupt_laz_chunk_count_is_an_error_not_an_abort() {
+        let cloud = sample((0..100).map(|i| i % 20).collect(), false);
+        let mut bytes = encode(Path::new("c.laz"), &cloud, true).unwrap();
+        let start = u32::from_le_bytes(bytes[96..100].try_into().unwrap()) as usize;
+        let table = u64::from_le_bytes(bytes[start..start + 8].try_into().unwrap()) as usize;
+        bytes[table + 4..table + 8].copy_from_slice(&u32::MAX.to_le_bytes());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("chunks.laz");
+        std::fs::write(&p, &bytes).unwrap();
+        let err = read(&p).unwrap_err().to_string();
+        assert!(err.contains("chunks.laz") && err.contains("corrupt LAZ chunk table"), "{err}");
+    }
+
+    #[test]
+    fn laz_whose_chunk_table_offset_is_only_at_the_end_reads() {
+        // What a writer that could not seek back leaves: -1 up front, the offset in the last 8 bytes.
+        let cloud = sample((0..100).map(|i| i % 20).collect(), true);
+        let mut bytes = encode(Path::new("e.laz"), &cloud, true).unwrap();
+        let start = u32::from_le_bytes(bytes[96..100].try_into().unwrap()) as usize;
+        let table: [u8; 8] = bytes[start..start + 8].try_into().unwrap();
+        bytes[start..start + 8].copy_from_slice(&(-1i64).to_le_bytes());
+        bytes.extend(table);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("end.laz");
+        std::fs::write(&p, &bytes).unwrap();
+        assert_close(&read(&p).unwrap(), &cloud);
+    }
+
+    #[test]
+    fn corrupt_point_count_is_an_error() {
+        let cloud = sample((0..10).collect(), false);
+        let mut bytes = encode(Path::new("n.las"), &cloud, false).unwrap();
+        bytes[107..111].copy_from_slice(&u32::MAX.to_le_bytes());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("n.las");
+        std::fs::write(&p, &bytes).unwrap();
+        let err = read(&p).unwrap_err().to_string();
+        assert!(
+            err.contains("n.las") && err.contains(&format!("promises {} points, found only 10", u32::MAX)),
+            "{err}"
+        );
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+        #[test]
+        fn reader_never_panics_on_damaged_files(
+            flips in proptest::collection::vec((0usize..6000, proptest::num::u8::ANY), 0..6),
+            cut in 0usize..7000,
+            laz in proptest::bool::ANY,
+            extended in proptest::bool::ANY,
+        ) {
+            // Extended (LAS 1.4) headers have the 64-bit counts and EVLR fields to damage too.
+            let cloud = sample((0..150).map(|i| i % 20 + if extended { 40 } else { 0 }).collect(), true);
+            let mut bytes = encode(Path::new("f.las"), &cloud, laz).unwrap();
+            for (at, v) in flips {
+                if let Some(b) = bytes.get_mut(at) {
+                    *b = v;
+                }
+            }
+            bytes.truncate(cut);
+            let dir = tempfile::tempdir().unwrap();
+            let p = dir.path().join("fuzz.las");
+            std::fs::write(&p, &bytes).unwrap();
+            let _ = read(&p);
+        }
+    }
+}

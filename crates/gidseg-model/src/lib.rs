@@ -1,0 +1,15 @@
+//! The GIDSeg network on candle: dynamic kNN graphs, fused EdgeConv, PIM, the conditional decoder,
+//! and its training. The graphs are built outside the autograd graph (plain Rust); the network's
+//! hot op, EdgeConv's gather-max, is a fused custom op with its own backward.
+
+pub mod config;
+pub mod edgeconv;
+pub mod gather_max;
+pub mod graph;
+pub mod knn_graph;
+pub mod loss;
+pub mod network;
+pub mod optim;
+pub mod params;
+mod simd;
+pub mod step;

@@ -1,0 +1,100 @@
+//! The training losses: sparse-label cross-entropy and the point-identity GAN terms (eqs. 4, 5).
+
+use candle_core::{DType, Result, Tensor};
+use gidseg_io::schema::IGNORE;
+
+/// softplus(x) = log(1 + e^x), computed stably as max(x, 0) + log(1 + e^-|x|).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// Mean cross-entropy over the annotated rows only (`targets[i] == IGNORE` rows are skipped),
+/// optionally weighted by class (`sum w_y * nll / sum w_y`, as PyTorch's weighted mean).
+/// `None` when no row of the batch is annotated.
+pub fn segmentation_loss(logits: &Tensor, targets: &[u16], class_weights: Option<&[f32]>) -> Result<Option<Tensor>> {
+    let rows: Vec<u32> = (0..targets.len() as u32).filter(|&i| targets[i as usize] != IGNORE).collect();
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    let dev = logits.device();
+    let picked = logits.index_select(&Tensor::from_slice(&rows, rows.len(), dev)?, 0)?;
+    let y: Vec<u32> = rows.iter().map(|&i| targets[i as usize] as u32).collect();
+    let y = Tensor::from_slice(&y, (y.len(), 1), dev)?;
+    let logp = candle_nn::ops::log_softmax(&picked, 1)?;
+    let nll = logp.gather(&y, 1)?.squeeze(1)?.neg()?;
+    match class_weights {
+        None => Ok(Some(nll.mean_all()?)),
+        Some(w) => {
+            let wy: Vec<f32> = rows.iter().map(|&i| w[targets[i as usize] as usize]).collect();
+            let wy = Tensor::from_vec(wy, rows.len(), dev)?.to_dtype(nll.dtype())?;
+            let total = wy.sum_all()?;
+            Ok(Some((nll * &wy)?.sum_all()?.broadcast_div(&total)?))
+        }
+    }
+}
+
+/// The generator's adversarial loss in its non-saturating form: -log D(delta), averaged. (Eq. 4
+/// writes log(1 - D(delta)), whose gradient vanishes exactly when D wins; same fixed point.)
+pub fn adversarial_loss(fake_logits: &Tensor) -> Result<Tensor> {
+    softplus(&fake_logits.neg()?)?.mean_all()
+}
+
+/// D's loss (eq. 5 as binary cross-entropy): noise is real (label 1), the residual fake (label 0).
+pub fn discriminator_loss(real_logits: &Tensor, fake_logits: &Tensor) -> Result<Tensor> {
+    softplus(&real_logits.neg()?)?.mean_all()? + softplus(fake_logits)?.mean_all()?
+}
+
+/// Per-class weights from annotated-label counts, `(median / count)^power`, for rare classes (the
+/// paper notes GIDSeg misses them); classes without annotations get weight 1.
+pub fn inverse_frequency_weights(counts: &[u64], power: f64) -> Vec<f32> {
+    let mut present: Vec<u64> = counts.iter().copied().filter(|&c| c > 0).collect();
+    if present.is_empty() {
+        return vec![1.0; counts.len()];
+    }
+    present.sort_unstable();
+    let median = present[present.len() / 2] as f64;
+    counts.iter().map(|&c| if c == 0 { 1.0 } else { (median / c as f64).powf(power) as f32 }).collect()
+}
+
+/// The scalar value of a loss tensor.
+pub fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn cross_entropy_skips_unannotated_rows() {
+        let dev = Device::Cpu;
+        let logits = Tensor::from_vec(vec![2.0f32, 0.0, 0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 5.0], (3, 3), &dev).unwrap();
+        let l = segmentation_loss(&logits, &[0, IGNORE, 2], None).unwrap().unwrap();
+        let row0 = -(2f64.exp() / (2f64.exp() + 2.0)).ln();
+        let row2 = (3f64).ln();
+        assert!((scalar(&l).unwrap() - (row0 + row2) / 2.0).abs() < 1e-6);
+        assert!(segmentation_loss(&logits, &[IGNORE; 3], None).unwrap().is_none());
+        let w = segmentation_loss(&logits, &[0, IGNORE, 2], Some(&[1.0, 1.0, 3.0])).unwrap().unwrap();
+        assert!((scalar(&w).unwrap() - (row0 + 3.0 * row2) / 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn gan_losses_match_binary_cross_entropy() {
+        let dev = Device::Cpu;
+        let z = Tensor::from_vec(vec![-3.0f64, 0.0, 2.5], 3, &dev).unwrap();
+        let sig = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let want: f64 = [-3.0f64, 0.0, 2.5].iter().map(|&x| -sig(x).ln()).sum::<f64>() / 3.0;
+        assert!((scalar(&adversarial_loss(&z).unwrap()).unwrap() - want).abs() < 1e-12);
+        let d = discriminator_loss(&z, &z).unwrap();
+        let want_d = want + [-3.0f64, 0.0, 2.5].iter().map(|&x| -(1.0 - sig(x)).ln()).sum::<f64>() / 3.0;
+        assert!((scalar(&d).unwrap() - want_d).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rare_classes_get_larger_weights() {
+        let w = inverse_frequency_weights(&[1000, 10, 0, 100], 0.5);
+        assert!(w[1] > w[3] && w[3] > w[0]);
+        assert_eq!(w[2], 1.0);
+    }
+}

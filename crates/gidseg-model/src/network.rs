@@ -1,0 +1,216 @@
+//! The GIDSeg network: Hierarchical Geometry Encoder (GSM + PIM) and Conditional Constraint Decoder.
+//!
+//! GSM: EdgeConv layers on dynamic kNN graphs of the global voxel points, outputs concatenated.
+//! PIM: the J*K point-identity RBF features of the dense neighbours. F_HGD = [GSM, PIM] goes through
+//! the Recons MLPs; the Seg MLPs predict the class, the Point Identity Generator predicts F_PID back,
+//! and the discriminator D judges `delta = F_PID - F_PID_hat` against small uniform noise.
+
+use crate::config::{GammaMode, ModelConfig};
+use crate::edgeconv::EdgeConv;
+use crate::graph::Graph;
+use crate::params::{Linear, Params};
+use candle_core::{Device, Result, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// One batch of samples, flattened to `rows = batch * n` voxel points.
+pub struct NetInput {
+    pub batch: usize,
+    /// `[rows, 4]`: x, y, z (already divided by `xyz_scale`), intensity.
+    pub points: Tensor,
+    /// `[rows, J*K]` fixed point-identity features (gamma = "fixed").
+    pub pim: Option<Tensor>,
+    /// `[rows, K]` squared distances to the dense neighbours (gamma = "learned").
+    pub dist2: Option<Tensor>,
+}
+
+pub struct NetOutput {
+    /// `[rows, classes]` unnormalised class scores.
+    pub logits: Tensor,
+    /// `[rows, seg[-1]]`: the second-to-last Seg MLP layer's features (for t-SNE, as Fig. 7).
+    pub seg_features: Tensor,
+    /// F_PID and the generator's F_PID_hat, `[rows, J*K]` (None without PIM or discriminator).
+    pub f_pid: Option<Tensor>,
+    pub f_pid_hat: Option<Tensor>,
+}
+
+pub struct GidSegNet {
+    pub config: ModelConfig,
+    pub classes: usize,
+    edge: Vec<EdgeConv>,
+    /// log of the J RBF widths when they are learned.
+    log_gamma: Option<Tensor>,
+    recons: Vec<Linear>,
+    seg: Vec<Linear>,
+    generator: Option<Linear>,
+    disc: Vec<Linear>,
+}
+
+/// Parameter-name prefix of the discriminator, which trains on its own optimiser.
+pub const DISCRIMINATOR_PREFIX: &str = "disc.";
+
+fn leaky(x: &Tensor, slope: f64) -> Result<Tensor> {
+    candle_nn::ops::leaky_relu(x, slope)
+}
+
+/// Inverted dropout with a mask from the run's seeded stream (candle's own draws are not seeded).
+fn dropout(x: &Tensor, p: f64, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
+    let Some(rng) = rng else { return Ok(x.clone()) };
+    if p <= 0.0 {
+        return Ok(x.clone());
+    }
+    let keep = 1.0 - p;
+    let mask: Vec<f32> =
+        (0..x.elem_count()).map(|_| if rng.random::<f64>() < keep { 1.0 / keep as f32 } else { 0.0 }).collect();
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    x * mask
+}
+
+impl GidSegNet {
+    /// Builds the network, registering its parameters in `params` (their draws follow its seed).
+    pub fn new(config: &ModelConfig, classes: usize, gammas: &[f64], params: &mut Params) -> Result<Self> {
+        config.validate().map_err(candle_core::Error::msg)?;
+        let slope = config.leaky_slope;
+        let mut edge = Vec::new();
+        let mut c_in = ModelConfig::INPUT_CHANNELS;
+        for (l, &c_out) in config.edge_channels.iter().enumerate() {
+            edge.push(EdgeConv::new(params, &format!("gsm.edgeconv{l}"), c_in, c_out, slope)?);
+            c_in = c_out;
+        }
+        let log_gamma = if config.pim && config.pim_gamma == GammaMode::Learned {
+            if gammas.len() != config.pim_j {
+                candle_core::bail!("{} gammas given for pim_j = {}", gammas.len(), config.pim_j);
+            }
+            let init =
+                Tensor::from_vec(gammas.iter().map(|g| g.ln()).collect::<Vec<_>>(), config.pim_j, &params.device)?;
+            Some(params.constant("pim.log_gamma", &init)?)
+        } else {
+            None
+        };
+        let mut width = config.gsm_dim() + config.pim_dim();
+        let mut recons = Vec::new();
+        for (l, &w) in config.recons.iter().enumerate() {
+            recons.push(params.linear(&format!("recons.{l}"), width, w, true)?);
+            width = w;
+        }
+        let recons_out = width;
+        let mut seg = Vec::new();
+        for (l, &w) in config.seg.iter().chain(std::iter::once(&classes)).enumerate() {
+            seg.push(params.linear(&format!("seg.{l}"), width, w, true)?);
+            width = w;
+        }
+        let mut disc = Vec::new();
+        let generator = if config.discriminator {
+            let g = params.linear("generator", recons_out, config.pim_dim(), true)?;
+            let mut w_in = config.pim_dim();
+            for (l, &w) in config.discriminator_hidden.iter().chain(std::iter::once(&1)).enumerate() {
+                disc.push(params.linear(&format!("{DISCRIMINATOR_PREFIX}{l}"), w_in, w, true)?);
+                w_in = w;
+            }
+            Some(g)
+        } else {
+            None
+        };
+        Ok(GidSegNet { config: config.clone(), classes, edge, log_gamma, recons, seg, generator, disc })
+    }
+
+    /// The point-identity descriptor F_PID of the batch.
+    fn point_identity(&self, input: &NetInput) -> Result<Option<Tensor>> {
+        if !self.config.pim {
+            return Ok(None);
+        }
+        match &self.log_gamma {
+            None => Ok(Some(input.pim.clone().ok_or_else(|| candle_core::Error::msg("input lacks PIM features"))?)),
+            Some(log_gamma) => {
+                let d2 = input.dist2.as_ref().ok_or_else(|| candle_core::Error::msg("input lacks dense distances"))?;
+                let (rows, k) = d2.dims2()?;
+                let j = self.config.pim_j;
+                let gamma = log_gamma.exp()?.reshape((1, j, 1))?;
+                // Same layout as the cache's fixed features: kernel-major, [gamma_1 x K, gamma_2 x K, ...].
+                let f = d2.reshape((rows, 1, k))?.broadcast_mul(&gamma)?.neg()?.exp()?;
+                Ok(Some(f.reshape((rows, j * k))?))
+            }
+        }
+    }
+
+    /// The forward pass; `train_rng` turns dropout on (and draws its masks).
+    pub fn forward(&self, input: &NetInput, mut train_rng: Option<&mut ChaCha8Rng>) -> Result<NetOutput> {
+        let slope = self.config.leaky_slope;
+        let mut x = input.points.clone();
+        let mut gsm = Vec::with_capacity(self.edge.len());
+        for conv in &self.edge {
+            let graph = Graph::knn(&x.detach(), input.batch, self.config.knn_m)?;
+            x = conv.forward(&x, &graph)?;
+            gsm.push(x.clone());
+        }
+        let f_pid = self.point_identity(input)?;
+        let mut parts = gsm;
+        if let Some(f) = &f_pid {
+            parts.push(f.clone());
+        }
+        let mut h = Tensor::cat(&parts, 1)?;
+        for layer in &self.recons {
+            h = leaky(&layer.forward(&h)?, slope)?;
+        }
+        let recons = h;
+        let mut s = recons.clone();
+        let last = self.seg.len() - 1;
+        let mut seg_features = s.clone();
+        for (l, layer) in self.seg.iter().enumerate() {
+            if l + 2 >= self.seg.len() {
+                s = dropout(&s, self.config.dropout, train_rng.as_deref_mut())?;
+            }
+            if l == last {
+                seg_features = s.clone();
+                s = layer.forward(&s)?;
+            } else {
+                s = leaky(&layer.forward(&s)?, slope)?;
+            }
+        }
+        let f_pid_hat = match &self.generator {
+            // exp(-gamma d^2) lies in (0, 1]: a sigmoid keeps the generator's output in range.
+            Some(g) => Some(candle_nn::ops::sigmoid(&g.forward(&recons)?)?),
+            None => None,
+        };
+        Ok(NetOutput { logits: s, seg_features, f_pid: if f_pid_hat.is_some() { f_pid } else { None }, f_pid_hat })
+    }
+
+    /// D's logit for each row of `delta` (`[rows, J*K]`): high means "looks like the noise".
+    pub fn discriminate(&self, delta: &Tensor) -> Result<Tensor> {
+        let mut h = delta.clone();
+        let last = self.disc.len().saturating_sub(1);
+        for (l, layer) in self.disc.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if l < last {
+                h = leaky(&h, self.config.leaky_slope)?;
+            }
+        }
+        h.squeeze(1)
+    }
+
+    pub fn has_discriminator(&self) -> bool {
+        !self.disc.is_empty()
+    }
+}
+
+/// Uniform noise U(0, sigma) shaped like `like`, from the seeded stream: D's "real" data.
+pub fn identity_noise(like: &Tensor, sigma: f64, rng: &mut ChaCha8Rng) -> Result<Tensor> {
+    let data: Vec<f32> = (0..like.elem_count()).map(|_| rng.random_range(0.0..sigma) as f32).collect();
+    Tensor::from_vec(data, like.shape(), like.device())?.to_dtype(like.dtype())
+}
+
+/// A random input of the right shapes and ranges, for tests and kernel benchmarks.
+pub fn random_input(batch: usize, n: usize, pim_dim: usize, k: usize, seed: u64, device: &Device) -> Result<NetInput> {
+    use rand::SeedableRng;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let rows = batch * n;
+    let pts: Vec<f32> = (0..rows * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let pim: Vec<f32> = (0..rows * pim_dim).map(|_| rng.random_range(0.0..1.0)).collect();
+    let d2: Vec<f32> = (0..rows * k).map(|_| rng.random_range(0.0..0.25)).collect();
+    Ok(NetInput {
+        batch,
+        points: Tensor::from_vec(pts, (rows, 4), device)?,
+        pim: (pim_dim > 0).then(|| Tensor::from_vec(pim, (rows, pim_dim), device)).transpose()?,
+        dist2: Some(Tensor::from_vec(d2, (rows, k), device)?),
+    })
+}
