@@ -39,6 +39,9 @@ struct Info {
     labels: BTreeMap<String, usize>,
     /// Training class name -> points, through the schema's learning map.
     classes: BTreeMap<String, usize>,
+    /// The training classes in the schema's order, for the text table.
+    #[serde(skip)]
+    class_order: Vec<String>,
     /// Points whose label the schema ignores (unlabeled, outlier, noise...).
     ignored: usize,
     /// Raw label id -> (name, points), as stored in the file.
@@ -72,6 +75,7 @@ pub fn run(args: InfoArgs) -> Result<()> {
         schema: None,
         labels: BTreeMap::new(),
         classes: BTreeMap::new(),
+        class_order: Vec::new(),
         ignored: 0,
         raw_labels: BTreeMap::new(),
     };
@@ -94,6 +98,7 @@ pub fn run(args: InfoArgs) -> Result<()> {
             }
         }
         info.classes = schema.classes().iter().zip(class_counts).map(|(c, n)| (c.name.clone(), n)).collect();
+        info.class_order = schema.class_names().iter().map(|s| s.to_string()).collect();
         info.labels = if schema.defines_categories() {
             info.classes.clone()
         } else {
@@ -133,7 +138,8 @@ fn print_text(info: &Info) {
             println!("  {id:>6}  {name:<22} {n:>10}");
         }
         println!("  training classes:");
-        for (name, n) in &info.classes {
+        for name in &info.class_order {
+            let n = &info.classes[name];
             let pct = 100.0 * *n as f64 / info.points.max(1) as f64;
             println!("  {:<30} {n:>10}  {pct:5.1} %", name);
         }
