@@ -49,6 +49,19 @@ pub fn write_label_file(path: &Path, labels: &[u32]) -> Result<()> {
     })
 }
 
+/// C's `%.{precision}e` (`1.000000e+00`), the number format of KITTI's text files; Rust's `{:e}`
+/// writes `1.000000e0`, which strict readers of the layout reject.
+pub fn format_c_exp(v: f64, precision: usize) -> String {
+    let s = format!("{v:.precision$e}");
+    match s.split_once('e') {
+        Some((mantissa, exp)) => {
+            let (sign, digits) = exp.strip_prefix('-').map_or(("+", exp), |d| ("-", d));
+            format!("{mantissa}e{sign}{digits:0>2}")
+        }
+        None => s, // inf / NaN
+    }
+}
+
 fn parse_floats(path: &Path, line_no: usize, text: &str, want: usize) -> Result<Vec<f64>> {
     let vals: Vec<f64> = text
         .split_whitespace()
@@ -82,7 +95,7 @@ pub fn read_poses(path: &Path) -> Result<Vec<Transform>> {
 pub fn write_poses(path: &Path, poses: &[Transform]) -> Result<()> {
     crate::write_atomic(path, |w| {
         for p in poses {
-            let line: Vec<String> = p.to_row_major().iter().map(|v| format!("{v:.6e}")).collect();
+            let line: Vec<String> = p.to_row_major().iter().map(|&v| format_c_exp(v, 6)).collect();
             writeln!(w, "{}", line.join(" "))?;
         }
         Ok(())
@@ -157,7 +170,7 @@ pub fn read_calib(path: &Path) -> Result<Calibration> {
 pub fn write_calib(path: &Path, calib: &Calibration) -> Result<()> {
     crate::write_atomic(path, |w| {
         for (k, v) in &calib.entries {
-            let vals: Vec<String> = v.iter().map(|x| format!("{x:.12e}")).collect();
+            let vals: Vec<String> = v.iter().map(|&x| format_c_exp(x, 12)).collect();
             writeln!(w, "{k}: {}", vals.join(" "))?;
         }
         Ok(())
@@ -176,7 +189,7 @@ pub fn read_times(path: &Path) -> Result<Vec<f64>> {
 pub fn write_times(path: &Path, times: &[f64]) -> Result<()> {
     crate::write_atomic(path, |w| {
         for t in times {
-            writeln!(w, "{t:.6e}")?;
+            writeln!(w, "{}", format_c_exp(*t, 6))?;
         }
         Ok(())
     })
@@ -296,6 +309,14 @@ mod tests {
         let w = seq.scan_to_world().unwrap();
         let p = w[0].apply([1.0, 2.0, 3.0]);
         assert!((p[0] - 1.0).abs() < 1e-9 && (p[2] - 3.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn numbers_are_written_as_kitti_writes_them() {
+        assert_eq!(format_c_exp(1.0, 6), "1.000000e+00");
+        assert_eq!(format_c_exp(-2.0669e-3, 6), "-2.066900e-03");
+        assert_eq!(format_c_exp(0.0, 6), "0.000000e+00");
+        assert_eq!(format_c_exp(4.5e102, 2), "4.50e+102");
     }
 
     #[test]

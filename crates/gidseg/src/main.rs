@@ -22,6 +22,8 @@ struct Cli {
 enum Command {
     /// Describe a point-cloud file: format, point count, bounds, intensity, labels.
     Info(cmd::info::InfoArgs),
+    /// Write a synthetic labelled LiDAR sequence in the SemanticKITTI layout.
+    Simulate(cmd::simulate::SimulateArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -31,6 +33,7 @@ fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
     let result = match cli.command {
         Command::Info(args) => cmd::info::run(args),
+        Command::Simulate(args) => cmd::simulate::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
