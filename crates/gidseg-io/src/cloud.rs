@@ -22,8 +22,13 @@ pub fn pack_label(semantic: u32, instance: u32) -> u32 {
 ///
 /// Labels are raw ids as the source file stores them (for SemanticKITTI: semantic id in the low 16 bits,
 /// instance id in the high 16); a [`crate::LabelSchema`] maps them to training classes.
+///
+/// Coordinates are f32 relative to `origin` (f64): a point's position in the file's frame is
+/// `origin + xyz`. Sensor-frame scans have origin zero; LAS tiles in projected coordinates (hundreds
+/// of kilometres, where f32 steps are 6 cm) get an origin at their corner so xyz keeps millimetres.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct PointCloud {
+    pub origin: [f64; 3],
     pub xyz: Vec<[f32; 3]>,
     /// Intensity / remission, by convention in [0, 1] where the format allows it.
     pub intensity: Vec<f32>,
@@ -40,7 +45,18 @@ pub struct Bounds {
 
 impl PointCloud {
     pub fn with_capacity(n: usize) -> Self {
-        PointCloud { xyz: Vec::with_capacity(n), intensity: Vec::with_capacity(n), rgb: None, labels: None }
+        PointCloud {
+            origin: [0.0; 3],
+            xyz: Vec::with_capacity(n),
+            intensity: Vec::with_capacity(n),
+            ..Default::default()
+        }
+    }
+
+    /// The position of point `i` in the file's own frame: `origin + xyz[i]`.
+    pub fn position(&self, i: usize) -> [f64; 3] {
+        let p = self.xyz[i];
+        [self.origin[0] + p[0] as f64, self.origin[1] + p[1] as f64, self.origin[2] + p[2] as f64]
     }
 
     pub fn len(&self) -> usize {
@@ -144,6 +160,7 @@ mod tests {
     #[test]
     fn drop_non_finite_keeps_attributes_aligned() {
         let mut c = PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[0.0, 0.0, 0.0], [f32::NAN, 1.0, 1.0], [2.0, 2.0, f32::INFINITY], [3.0, 3.0, 3.0]],
             intensity: vec![0.0, 0.1, 0.2, 0.3],
             rgb: Some(vec![[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]]),

@@ -178,6 +178,7 @@ mod tests {
 
     fn labelled() -> PointCloud {
         PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[1.0, 2.0, 3.0], [-1.5, 0.25, 8.0]],
             intensity: vec![0.5, 0.25],
             rgb: Some(vec![[1, 2, 3], [250, 128, 0]]),
@@ -194,7 +195,8 @@ mod tests {
             write_cloud(&p, &cloud).unwrap();
             let back = read_cloud(&p).unwrap();
             assert_eq!(back.len(), 2, "{name}");
-            for (a, b) in back.xyz.iter().zip(&cloud.xyz) {
+            for i in 0..cloud.len() {
+                let (a, b) = (back.position(i), cloud.position(i));
                 for k in 0..3 {
                     assert!((a[k] - b[k]).abs() < 1e-3, "{name}: {a:?} vs {b:?}");
                 }

@@ -283,6 +283,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let seq = Sequence::new(dir.path(), "07");
         let cloud = PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[1.0, 2.0, 3.0], [-4.0, 5.5, 0.25]],
             intensity: vec![0.5, 0.0],
             rgb: None,
@@ -323,7 +324,8 @@ mod tests {
     fn label_count_mismatch_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let seq = Sequence::new(dir.path(), "00");
-        let cloud = PointCloud { xyz: vec![[0.0; 3]; 3], intensity: vec![0.0; 3], rgb: None, labels: None };
+        let cloud =
+            PointCloud { origin: [0.0; 3], xyz: vec![[0.0; 3]; 3], intensity: vec![0.0; 3], rgb: None, labels: None };
         write_scan(&seq.scan_path("000001"), &cloud).unwrap();
         write_label_file(&seq.label_path("000001"), &[1, 2]).unwrap();
         let err = seq.read_scan_with_labels("000001").unwrap_err().to_string();

@@ -134,6 +134,11 @@ pub fn read(path: &Path) -> Result<PointCloud> {
     let mut cloud = PointCloud::with_capacity(capacity);
     let mut labels = Vec::with_capacity(capacity);
     let mut rgb16: Vec<[u16; 3]> = Vec::new();
+    // Projected coordinates (hundreds of km) lose centimetres in f32: keep them relative to an f64
+    // origin, the header's minimum corner rounded to a metre.
+    let b = header.bounds();
+    cloud.origin = [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()].map(|v| if v.is_finite() { v } else { 0.0 });
+    let o = cloud.origin;
     let mut pd = PointDataBuilder::new().for_header(header).build();
     let mut done = 0u64;
     while done < promised {
@@ -147,7 +152,9 @@ pub fn read(path: &Path) -> Result<PointCloud> {
         if got == 0 {
             return Err(crate::format::cut_short(path, "points", promised, done, ""));
         }
-        cloud.xyz.extend(pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| [x as f32, y as f32, z as f32]));
+        cloud.xyz.extend(
+            pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| [(x - o[0]) as f32, (y - o[1]) as f32, (z - o[2]) as f32]),
+        );
         cloud.intensity.extend(pd.intensity().map(|i| f32::from(i) / 65535.0));
         labels.extend(pd.classification().map(u32::from));
         if let Some(colours) = pd.rgb() {
@@ -206,7 +213,7 @@ pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u
         if extent >= f64::from(i32::MAX) {
             return Err(Error::format(path, format!("extent {extent:.0} mm on axis {a} is too large for LAS at 1 mm")));
         }
-        Ok(Transform { scale: SCALE, offset: f64::from(bounds.min[a]) })
+        Ok(Transform { scale: SCALE, offset: cloud.origin[a] + f64::from(bounds.min[a]) })
     };
     let transforms = Vector { x: axis(0)?, y: axis(1)?, z: axis(2)? };
 
@@ -262,6 +269,7 @@ mod tests {
     fn sample(labels: Vec<u32>, rgb: bool) -> PointCloud {
         let n = labels.len();
         PointCloud {
+            origin: [0.0; 3],
             xyz: (0..n).map(|i| [i as f32 * 1.5 - 3.0, 100.25 + i as f32, -7.125 * i as f32]).collect(),
             intensity: (0..n).map(|i| i as f32 / n as f32).collect(),
             rgb: rgb.then(|| (0..n).map(|i| [i as u8, 255 - i as u8, 7]).collect()),
@@ -271,7 +279,8 @@ mod tests {
 
     fn assert_close(a: &PointCloud, b: &PointCloud) {
         assert_eq!(a.len(), b.len());
-        for (p, q) in a.xyz.iter().zip(&b.xyz) {
+        for i in 0..a.len() {
+            let (p, q) = (a.position(i), b.position(i));
             for k in 0..3 {
                 assert!((p[k] - q[k]).abs() <= 0.0006, "{p:?} vs {q:?}");
             }

@@ -262,6 +262,7 @@ impl VertexPlan {
 
     fn cloud(&self, capacity: usize) -> PointCloud {
         PointCloud {
+            origin: [0.0; 3],
             rgb: self.colour_scale.map(|_| Vec::with_capacity(capacity)),
             labels: self.has_label.then(|| Vec::with_capacity(capacity)),
             ..PointCloud::with_capacity(capacity)
@@ -270,7 +271,12 @@ impl VertexPlan {
 
     /// Appends one vertex from its values indexed by role; a label that is not a u32 is an error message.
     fn push(&self, cloud: &mut PointCloud, v: &[f64; 8]) -> std::result::Result<(), String> {
-        cloud.xyz.push([v[0] as f32, v[1] as f32, v[2] as f32]);
+        if cloud.xyz.is_empty() && v[..3].iter().any(|c| c.abs() > ORIGIN_THRESHOLD) {
+            // Georeferenced coordinates: keep f32 precision relative to the first vertex's metre corner.
+            cloud.origin = [v[0].floor(), v[1].floor(), v[2].floor()];
+        }
+        let o = cloud.origin;
+        cloud.xyz.push([(v[0] - o[0]) as f32, (v[1] - o[1]) as f32, (v[2] - o[2]) as f32]);
         cloud.intensity.push(if self.has_intensity { (v[3] * self.intensity_scale) as f32 } else { 0.0 });
         if let Some(labels) = &mut cloud.labels {
             let l = v[Role::Label as usize];
@@ -440,7 +446,10 @@ fn decode_ascii<R: BufRead>(
     Ok(())
 }
 
-/// The header [`write`] emits for `cloud`: x y z intensity as float, then red green blue (uchar) where the
+/// Coordinates beyond this (metres) are read relative to an origin, as f32 would lose centimetres.
+const ORIGIN_THRESHOLD: f64 = 1.0e4;
+
+/// The header [`write`] emits for `cloud`: x y z (double where the cloud has an origin) and intensity as float, then red green blue (uchar) where the
 /// cloud has colour and label (uint) where it has labels.
 fn header_text(cloud: &PointCloud, encoding: Encoding) -> String {
     let format = match encoding {
@@ -449,9 +458,11 @@ fn header_text(cloud: &PointCloud, encoding: Encoding) -> String {
         Encoding::BinaryBigEndian => "binary_big_endian",
     };
     let mut h = format!("ply\nformat {format} 1.0\ncomment written by gidseg\nelement vertex {}\n", cloud.len());
-    for p in ["x", "y", "z", "intensity"] {
-        h += &format!("property float {p}\n");
+    let coord = if cloud.origin == [0.0; 3] { "float" } else { "double" };
+    for p in ["x", "y", "z"] {
+        h += &format!("property {coord} {p}\n");
     }
+    h += "property float intensity\n";
     if cloud.rgb.is_some() {
         h += "property uchar red\nproperty uchar green\nproperty uchar blue\n";
     }
@@ -472,12 +483,17 @@ pub fn encode<W: Write>(w: &mut W, cloud: &PointCloud, encoding: Encoding) -> st
     w.write_all(header_text(cloud, encoding).as_bytes())?;
     let big = encoding == Encoding::BinaryBigEndian;
     let f = |v: f32| if big { v.to_be_bytes() } else { v.to_le_bytes() };
+    let double = cloud.origin != [0.0; 3];
     for i in 0..cloud.len() {
-        let [x, y, z] = cloud.xyz[i];
+        let [x, y, z] = cloud.position(i);
         let rgb = cloud.rgb.as_ref().map(|c| c[i]);
         let label = cloud.labels.as_ref().map(|l| l[i]);
         if encoding == Encoding::Ascii {
-            write!(w, "{x} {y} {z} {}", cloud.intensity[i])?;
+            if double {
+                write!(w, "{x} {y} {z} {}", cloud.intensity[i])?;
+            } else {
+                write!(w, "{} {} {} {}", x as f32, y as f32, z as f32, cloud.intensity[i])?;
+            }
             if let Some([r, g, b]) = rgb {
                 write!(w, " {r} {g} {b}")?;
             }
@@ -486,9 +502,16 @@ pub fn encode<W: Write>(w: &mut W, cloud: &PointCloud, encoding: Encoding) -> st
             }
             w.write_all(b"\n")?;
         } else {
-            for v in [x, y, z, cloud.intensity[i]] {
-                w.write_all(&f(v))?;
+            if double {
+                for v in [x, y, z] {
+                    w.write_all(&if big { v.to_be_bytes() } else { v.to_le_bytes() })?;
+                }
+            } else {
+                for v in [x as f32, y as f32, z as f32] {
+                    w.write_all(&f(v))?;
+                }
             }
+            w.write_all(&f(cloud.intensity[i]))?;
             if let Some(c) = rgb {
                 w.write_all(&c)?;
             }
@@ -508,6 +531,7 @@ mod tests {
 
     fn sample() -> PointCloud {
         PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[1.5, -2.25, 3.125], [0.1, 1e6, -0.0], [f32::MIN_POSITIVE, -7.0, 42.0]],
             intensity: vec![0.0, 0.5, 1.0],
             rgb: Some(vec![[1, 2, 3], [255, 0, 128], [9, 9, 9]]),

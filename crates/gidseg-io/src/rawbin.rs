@@ -69,6 +69,7 @@ mod tests {
 
     fn sample() -> PointCloud {
         PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[1.0, -2.0, 3.5], [0.25, 0.5, -0.75]],
             intensity: vec![0.1, 0.9],
             rgb: None,

@@ -325,10 +325,18 @@ pub fn decode_labels<R: Read>(path: &Path, src: R) -> Result<Vec<u32>> {
 pub fn write_txt(path: &Path, cloud: &PointCloud) -> Result<()> {
     crate::format::check_cloud(path, cloud)?;
     crate::write_atomic(path, |w| {
+        let offset = cloud.origin != [0.0; 3];
         for i in 0..cloud.len() {
-            let [x, y, z] = cloud.xyz[i];
             let [r, g, b] = cloud.rgb.as_ref().map_or([0; 3], |c| c[i]);
-            writeln!(w, "{x} {y} {z} {} {r} {g} {b}", intensity_to_raw(cloud.intensity[i]))?;
+            let raw = intensity_to_raw(cloud.intensity[i]);
+            if offset {
+                // Georeferenced (see `PointCloud::origin`): 0.1 mm in the file's own frame.
+                let [x, y, z] = cloud.position(i);
+                writeln!(w, "{x:.4} {y:.4} {z:.4} {raw} {r} {g} {b}")?;
+            } else {
+                let [x, y, z] = cloud.xyz[i];
+                writeln!(w, "{x} {y} {z} {raw} {r} {g} {b}")?;
+            }
         }
         Ok(())
     })
@@ -350,6 +358,7 @@ mod tests {
 
     fn sample() -> PointCloud {
         PointCloud {
+            origin: [0.0; 3],
             xyz: vec![[1.5, -2.25, 3.125], [0.001, 123456.79, -0.0], [1e-7, 3.4e38, -42.0]],
             intensity: vec![intensity_from_raw(-1446.0), intensity_from_raw(2047.0), intensity_from_raw(-2048.0)],
             rgb: Some(vec![[91, 86, 71], [0, 255, 1], [7, 8, 9]]),

@@ -97,9 +97,10 @@ fn sample_c_survives_our_las_and_laz_writers() {
         assert_eq!(back.rgb, cloud.rgb, "{name}");
         assert_eq!(back.intensity, cloud.intensity, "{name}");
         // f32 coordinates written at 1 mm come back within the f32 spacing of these magnitudes plus 0.5 mm.
-        for (a, b) in back.xyz.iter().zip(&cloud.xyz) {
+        for i in 0..cloud.len() {
+            let (a, b) = (back.position(i), cloud.position(i));
             for k in 0..3 {
-                let tol = 5e-4 + 2.0 * f32::EPSILON * b[k].abs();
+                let tol = 5e-4 + 2.0 * f64::from(f32::EPSILON) * b[k].abs();
                 assert!((a[k] - b[k]).abs() <= tol, "{name}: {a:?} vs {b:?}");
             }
         }
@@ -113,7 +114,12 @@ fn sample_c_survives_ply_and_semantic3d() {
     let tmp = tempfile::tempdir().unwrap();
     let ply = tmp.path().join("sample_c.ply");
     gidseg_io::write_cloud(&ply, &cloud).unwrap();
-    assert_eq!(read_cloud(&ply).unwrap(), cloud);
+    let back = read_cloud(&ply).unwrap();
+    assert_eq!((&back.intensity, &back.rgb, &back.labels), (&cloud.intensity, &cloud.rgb, &cloud.labels));
+    for i in 0..cloud.len() {
+        let (a, b) = (back.position(i), cloud.position(i));
+        assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-6), "point {i}: {a:?} vs {b:?}");
+    }
     // Semantic3D quantises intensity to 4096 steps and keeps labels apart.
     let txt = tmp.path().join("sample_c.txt");
     let labels = tmp.path().join("sample_c.labels");
@@ -121,7 +127,14 @@ fn sample_c_survives_ply_and_semantic3d() {
     gidseg_io::write_cloud(&labels, &cloud).unwrap();
     let mut back = read_cloud(&txt).unwrap();
     back.labels = Some(read_labels(&labels, back.len()).unwrap());
-    assert_eq!(back.xyz, cloud.xyz);
+    // Semantic3D files are read in f32 (the dataset's coordinates are local): equal up to f32 rounding.
+    for i in 0..cloud.len() {
+        let (a, b) = (back.position(i), cloud.position(i));
+        assert!(
+            (0..3).all(|k| (a[k] - b[k]).abs() <= 2.0 * f64::from(f32::EPSILON) * b[k].abs() + 1e-4),
+            "{a:?} vs {b:?}"
+        );
+    }
     assert_eq!(back.rgb, cloud.rgb);
     assert_eq!(back.labels, cloud.labels);
     for (a, b) in back.intensity.iter().zip(&cloud.intensity) {

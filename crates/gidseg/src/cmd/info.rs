@@ -28,8 +28,8 @@ struct Info {
     format: String,
     points: usize,
     non_finite: usize,
-    bbox_min: Option<[f32; 3]>,
-    bbox_max: Option<[f32; 3]>,
+    bbox_min: Option<[f64; 3]>,
+    bbox_max: Option<[f64; 3]>,
     intensity_min: Option<f32>,
     intensity_max: Option<f32>,
     has_rgb: bool,
@@ -60,15 +60,19 @@ pub fn run(args: InfoArgs) -> Result<()> {
     if non_finite > 0 {
         tracing::warn!("{}: {non_finite} points with non-finite coordinates", args.path.display());
     }
-    let bounds = cloud.bounds();
+    // Bounds in the file's own frame (the cloud stores xyz relative to its f64 origin).
+    let bounds = cloud.bounds().map(|b| {
+        let world = |v: [f32; 3]| -> [f64; 3] { std::array::from_fn(|a| cloud.origin[a] + v[a] as f64) };
+        (world(b.min), world(b.max))
+    });
     let irange = cloud.intensity_range();
     let mut info = Info {
         path: args.path.display().to_string(),
         format: format.name(),
         points: cloud.len(),
         non_finite,
-        bbox_min: bounds.map(|b| b.min),
-        bbox_max: bounds.map(|b| b.max),
+        bbox_min: bounds.map(|b| b.0),
+        bbox_max: bounds.map(|b| b.1),
         intensity_min: irange.map(|r| r.0),
         intensity_max: irange.map(|r| r.1),
         has_rgb: cloud.rgb.is_some(),
