@@ -32,8 +32,11 @@ pub struct ModelConfig {
     pub knn_m: usize,
     /// Use the Point Identity Module (false: GSM only, a DGCNN-like net; the ablation).
     pub pim: bool,
-    /// RBF kernels J and dense neighbours K of the PIM (paper: 4, 16).
+    /// RBF kernels J and dense neighbours K of the PIM (paper: 4, 16). Not config keys here: they
+    /// are the preprocessing's `pim.kernels` and `neighbors.k`, copied in by `RunConfig::resolve`.
+    #[serde(skip)]
     pub pim_j: usize,
+    #[serde(skip)]
     pub pim_k: usize,
     pub pim_gamma: GammaMode,
     /// Recons MLPs after F_HGD (paper: 576 -> 256 -> 128).
@@ -54,6 +57,19 @@ pub struct ModelConfig {
     pub dropout: f64,
     /// Divisor of the sensor-frame xyz fed to the first EdgeConv, so inputs are O(1).
     pub xyz_scale: f64,
+    /// Normalisation after each EdgeConv's neighbourhood max and each Recons MLP. Not in the paper
+    /// (DGCNN uses BatchNorm). "layer" is a per-point LayerNorm after the max, which keeps the
+    /// decomposed EdgeConv exact; it fitted one real scan worse (80 % vs 91 % in the same steps), so
+    /// the default is "none".
+    pub norm: NormKind,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum NormKind {
+    #[default]
+    None,
+    Layer,
 }
 
 impl Default for ModelConfig {
@@ -74,6 +90,7 @@ impl Default for ModelConfig {
             leaky_slope: 0.2,
             dropout: 0.3,
             xyz_scale: 10.0,
+            norm: NormKind::None,
         }
     }
 }

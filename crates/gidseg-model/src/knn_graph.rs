@@ -103,27 +103,34 @@ impl TopM {
             self.j.push(j);
         }
         let mut thr = self.d[m - 1];
-        // Most candidates lose to the current m-th best: test a chunk's minimum first (vectorises),
-        // and walk the chunk only when something in it can enter.
+        // Most candidates lose to the current m-th best: test a chunk's minimum first (fixed-size, so
+        // it vectorises), and walk the chunk only when something in it can enter.
         const CHUNK: usize = 16;
         let mut j0 = m;
-        while j0 < n {
-            let len = CHUNK.min(n - j0);
-            let mut vals = [f32::INFINITY; CHUNK];
-            let mut lowest = f32::INFINITY;
-            for t in 0..len {
-                vals[t] = norms[j0 + t] - 2.0 * gram_row[j0 + t];
-                lowest = lowest.min(vals[t]);
+        while j0 + CHUNK <= n {
+            let g: &[f32; CHUNK] = gram_row[j0..j0 + CHUNK].try_into().expect("chunk");
+            let nn: &[f32; CHUNK] = norms[j0..j0 + CHUNK].try_into().expect("chunk");
+            let mut vals = [0f32; CHUNK];
+            for t in 0..CHUNK {
+                vals[t] = nn[t] - 2.0 * g[t];
             }
+            let lowest = vals.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a });
             if lowest < thr {
-                for t in 0..len {
-                    if vals[t] < thr {
-                        self.insert(vals[t], (j0 + t) as u32);
+                for (t, &v) in vals.iter().enumerate() {
+                    if v < thr {
+                        self.insert(v, (j0 + t) as u32);
                         thr = self.d[m - 1];
                     }
                 }
             }
-            j0 += len;
+            j0 += CHUNK;
+        }
+        for j in j0..n {
+            let v = norms[j] - 2.0 * gram_row[j];
+            if v < thr {
+                self.insert(v, j as u32);
+                thr = self.d[m - 1];
+            }
         }
     }
 

@@ -2,7 +2,10 @@
 //! and its training. The graphs are built outside the autograd graph (plain Rust); the network's
 //! hot op, EdgeConv's gather-max, is a fused custom op with its own backward.
 
+pub mod bench;
+pub mod checkpoint;
 pub mod config;
+pub mod dataset;
 pub mod edgeconv;
 pub mod gather_max;
 pub mod graph;
@@ -11,5 +14,7 @@ pub mod loss;
 pub mod network;
 pub mod optim;
 pub mod params;
+pub mod run;
 mod simd;
 pub mod step;
+pub mod train;

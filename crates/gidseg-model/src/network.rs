@@ -5,7 +5,7 @@
 //! the Recons MLPs; the Seg MLPs predict the class, the Point Identity Generator predicts F_PID back,
 //! and the discriminator D judges `delta = F_PID - F_PID_hat` against small uniform noise.
 
-use crate::config::{GammaMode, ModelConfig};
+use crate::config::{GammaMode, ModelConfig, NormKind};
 use crate::edgeconv::EdgeConv;
 use crate::graph::Graph;
 use crate::params::{Linear, Params};
@@ -34,10 +34,40 @@ pub struct NetOutput {
     pub f_pid_hat: Option<Tensor>,
 }
 
+/// Per-point LayerNorm over channels with a learned scale and shift.
+struct LayerNorm {
+    gamma: Tensor,
+    beta: Tensor,
+}
+
+impl LayerNorm {
+    fn new(p: &mut Params, name: &str, width: usize) -> Result<Self> {
+        let ones = Tensor::ones(width, p.dtype, &p.device)?;
+        Ok(LayerNorm {
+            gamma: p.constant(&format!("{name}.gamma"), &ones)?,
+            beta: p.uniform(&format!("{name}.beta"), &[width], 0.0)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm(x, &self.gamma, &self.beta, 1e-5)
+    }
+}
+
+/// An optional normalisation, applied where the config puts one.
+fn norm(n: &Option<LayerNorm>, x: Tensor) -> Result<Tensor> {
+    match n {
+        Some(n) => n.forward(&x),
+        None => Ok(x),
+    }
+}
+
 pub struct GidSegNet {
     pub config: ModelConfig,
     pub classes: usize,
     edge: Vec<EdgeConv>,
+    edge_norm: Vec<Option<LayerNorm>>,
+    recons_norm: Vec<Option<LayerNorm>>,
     /// log of the J RBF widths when they are learned.
     log_gamma: Option<Tensor>,
     recons: Vec<Linear>,
@@ -71,10 +101,17 @@ impl GidSegNet {
     pub fn new(config: &ModelConfig, classes: usize, gammas: &[f64], params: &mut Params) -> Result<Self> {
         config.validate().map_err(candle_core::Error::msg)?;
         let slope = config.leaky_slope;
+        let layer_norm = config.norm == NormKind::Layer;
         let mut edge = Vec::new();
+        let mut edge_norm = Vec::new();
         let mut c_in = ModelConfig::INPUT_CHANNELS;
         for (l, &c_out) in config.edge_channels.iter().enumerate() {
             edge.push(EdgeConv::new(params, &format!("gsm.edgeconv{l}"), c_in, c_out, slope)?);
+            edge_norm.push(if layer_norm {
+                Some(LayerNorm::new(params, &format!("gsm.norm{l}"), c_out)?)
+            } else {
+                None
+            });
             c_in = c_out;
         }
         let log_gamma = if config.pim && config.pim_gamma == GammaMode::Learned {
@@ -89,8 +126,14 @@ impl GidSegNet {
         };
         let mut width = config.gsm_dim() + config.pim_dim();
         let mut recons = Vec::new();
+        let mut recons_norm = Vec::new();
         for (l, &w) in config.recons.iter().enumerate() {
             recons.push(params.linear(&format!("recons.{l}"), width, w, true)?);
+            recons_norm.push(if layer_norm {
+                Some(LayerNorm::new(params, &format!("recons.norm{l}"), w)?)
+            } else {
+                None
+            });
             width = w;
         }
         let recons_out = width;
@@ -111,7 +154,18 @@ impl GidSegNet {
         } else {
             None
         };
-        Ok(GidSegNet { config: config.clone(), classes, edge, log_gamma, recons, seg, generator, disc })
+        Ok(GidSegNet {
+            config: config.clone(),
+            classes,
+            edge,
+            edge_norm,
+            recons_norm,
+            log_gamma,
+            recons,
+            seg,
+            generator,
+            disc,
+        })
     }
 
     /// The point-identity descriptor F_PID of the batch.
@@ -138,9 +192,12 @@ impl GidSegNet {
         let slope = self.config.leaky_slope;
         let mut x = input.points.clone();
         let mut gsm = Vec::with_capacity(self.edge.len());
-        for conv in &self.edge {
-            let graph = Graph::knn(&x.detach(), input.batch, self.config.knn_m)?;
-            x = conv.forward(&x, &graph)?;
+        for (l, (conv, n)) in self.edge.iter().zip(&self.edge_norm).enumerate() {
+            // The first graph joins spatial neighbours (xyz only, as DGCNN): intensity differences
+            // must not outweigh metres. Later graphs live in the learned feature space.
+            let space = if l == 0 { x.narrow(1, 0, 3)? } else { x.clone() };
+            let graph = Graph::knn(&space.detach(), input.batch, self.config.knn_m)?;
+            x = norm(n, conv.forward(&x, &graph)?)?;
             gsm.push(x.clone());
         }
         let f_pid = self.point_identity(input)?;
@@ -149,8 +206,8 @@ impl GidSegNet {
             parts.push(f.clone());
         }
         let mut h = Tensor::cat(&parts, 1)?;
-        for layer in &self.recons {
-            h = leaky(&layer.forward(&h)?, slope)?;
+        for (layer, n) in self.recons.iter().zip(&self.recons_norm) {
+            h = leaky(&norm(n, layer.forward(&h)?)?, slope)?;
         }
         let recons = h;
         let mut s = recons.clone();

@@ -24,6 +24,10 @@ enum Command {
     Info(cmd::info::InfoArgs),
     /// Write a synthetic labelled LiDAR sequence in the SemanticKITTI layout.
     Simulate(cmd::simulate::SimulateArgs),
+    /// Preprocess a dataset into the network's cache (voxels, neighbours, PIM features, sparse labels).
+    Preprocess(cmd::preprocess::PreprocessArgs),
+    /// Benchmarks: preprocessing of one scan (and, later, training and inference).
+    Bench(cmd::bench::BenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -34,6 +38,8 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Info(args) => cmd::info::run(args),
         Command::Simulate(args) => cmd::simulate::run(args),
+        Command::Preprocess(args) => cmd::preprocess::run(args),
+        Command::Bench(args) => cmd::bench::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

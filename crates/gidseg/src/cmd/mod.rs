@@ -1,4 +1,6 @@
 //! One module a subcommand.
 
+pub mod bench;
 pub mod info;
+pub mod preprocess;
 pub mod simulate;

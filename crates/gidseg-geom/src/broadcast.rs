@@ -1,0 +1,502 @@
+//! Broadcasting voxel labels back to every raw point: each point takes the label of its nearest
+//! labelled voxel point.
+//!
+//! The rule: a raw point gets the label of the nearest voxel point (exact Euclidean nearest, ties to
+//! the lower voxel index) when that lies within `radius`; beyond it, [`Fallback`] decides: `Nearest`
+//! (the default) still takes the nearest one's label, so that every point is labelled as the
+//! evaluation needs, and `Ignore` leaves [`IGNORE`]. [`BroadcastStats`] counts the points beyond the
+//! radius either way.
+//!
+//! Speed: a scan's points come ring by ring, so consecutive points are close. They are taken in
+//! batches whose bounding box stays within 1 m. For a batch with centre c and half-diagonal h, every
+//! query has a voxel point within h + d(c) (d(c): c's nearest distance), so its nearest lies within
+//! that of the box. [`VoxelIndex`] keeps, per 1.5 m xy column, the voxel points of the 3 x 3 columns
+//! around it in one contiguous list: one vectorised pass over the list of the batch's centre column
+//! yields d(c) and the candidates, provably complete when the reach stays inside the list's
+//! neighbourhood; otherwise a search of the [`crate::neighbors::NeighborGrid`] (a coarser one far
+//! from every voxel point, beyond the crop) gathers them. Each query of the batch then tests only
+//! the candidates, eight queries a vector step. Exact: equal to brute force, ties to the lower index.
+
+use crate::error::Result;
+use crate::neighbors::{NeighborGrid, dist2};
+use gidseg_io::schema::IGNORE;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// What a point with no voxel point within the radius gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fallback {
+    /// The label of the nearest voxel point at whatever distance.
+    #[default]
+    Nearest,
+    /// [`IGNORE`] (written as 0 = unlabelled).
+    Ignore,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BroadcastStats {
+    pub points: usize,
+    /// Points whose nearest voxel point lies beyond the radius.
+    pub beyond_radius: usize,
+}
+
+/// Cells of the two grids over the voxel points, metres (any size is exact; these suit a few
+/// thousand voxel points over a 60 m crop).
+const FINE_CELL: f32 = 1.0;
+const COARSE_CELL: f32 = 6.0;
+/// Longest side of a batch of consecutive queries, metres, and most queries a batch.
+const BATCH_EXTENT: f32 = 1.0;
+const BATCH_MAX: usize = 128;
+
+/// The voxel points of a broadcast, indexed for nearest-point queries: per xy column of
+/// [`LIST_CELL`] metres, the points of the 3 x 3 columns around it, in one contiguous
+/// structure-of-arrays list (each point in nine lists), so that a batch near the column's middle
+/// finds its candidates in one scan; plus two grids for the batches the lists do not cover.
+#[derive(Debug, Clone)]
+pub struct VoxelIndex {
+    points: Vec<[f32; 3]>,
+    fine: NeighborGrid,
+    coarse: NeighborGrid,
+    origin: [f32; 2],
+    n: [usize; 2],
+    start: Vec<u32>,
+    lx: Vec<f32>,
+    ly: Vec<f32>,
+    lz: Vec<f32>,
+    lid: Vec<u32>,
+}
+
+/// Column of the neighbourhood lists, metres.
+const LIST_CELL: f32 = 1.5;
+
+impl VoxelIndex {
+    pub fn new(points: &[[f32; 3]]) -> Result<VoxelIndex> {
+        let (lo, hi) = if points.is_empty() {
+            ([0.0; 3], [0.0; 3])
+        } else {
+            crate::voxel::bounds(points).ok_or_else(|| crate::voxel::first_bad(points))?
+        };
+        let n = [((hi[0] - lo[0]) / LIST_CELL) as usize + 1, ((hi[1] - lo[1]) / LIST_CELL) as usize + 1];
+        if n[0] * n[1] > 1 << 22 {
+            return Err(crate::error::Error::input("", "voxel points spread too wide for a broadcast index"));
+        }
+        let col = |p: &[f32; 3]| -> [usize; 2] {
+            std::array::from_fn(|a| (((p[a] - lo[a]) / LIST_CELL) as usize).min(n[a] - 1))
+        };
+        let mut start = vec![0u32; n[0] * n[1] + 1];
+        let targets = |c: [usize; 2], f: &mut dyn FnMut(usize)| {
+            for ix in c[0].saturating_sub(1)..=(c[0] + 1).min(n[0] - 1) {
+                for iy in c[1].saturating_sub(1)..=(c[1] + 1).min(n[1] - 1) {
+                    f(ix * n[1] + iy);
+                }
+            }
+        };
+        let cols: Vec<[usize; 2]> = points.iter().map(col).collect();
+        for &c in &cols {
+            targets(c, &mut |t| start[t + 1] += 1);
+        }
+        // Each list padded to whole blocks of eight with points at infinity.
+        let mut acc = 0u32;
+        for s in start.iter_mut() {
+            acc += s.next_multiple_of(8);
+            *s = acc;
+        }
+        let total = acc as usize;
+        let (mut lx, mut ly, mut lz) =
+            (vec![f32::INFINITY; total], vec![f32::INFINITY; total], vec![f32::INFINITY; total]);
+        let mut lid = vec![u32::MAX; total];
+        let mut fill = start.clone();
+        for (i, (&c, p)) in cols.iter().zip(points).enumerate() {
+            targets(c, &mut |t| {
+                let j = fill[t] as usize;
+                fill[t] += 1;
+                (lx[j], ly[j], lz[j], lid[j]) = (p[0], p[1], p[2], i as u32);
+            });
+        }
+        Ok(VoxelIndex {
+            points: points.to_vec(),
+            fine: NeighborGrid::new(points, FINE_CELL)?,
+            coarse: NeighborGrid::new(points, COARSE_CELL)?,
+            origin: [lo[0], lo[1]],
+            n,
+            start,
+            lx,
+            ly,
+            lz,
+            lid,
+        })
+    }
+
+    /// The list covering the box lo..=hi, when the box's centre column's neighbourhood holds every
+    /// voxel point within `reach(d)` of the box, where d is the centre's nearest distance found in
+    /// the list: the list's range and the xy margin from the box to the neighbourhood's inner sides.
+    #[inline(always)]
+    fn list_for(&self, lo: [f32; 3], hi: [f32; 3]) -> (usize, usize, f32, f32) {
+        let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5];
+        let mut margin_box = f32::INFINITY;
+        let mut margin_c = f32::INFINITY;
+        let mut idx = [0usize; 2];
+        for a in 0..2 {
+            let f = ((c[a] - self.origin[a]) / LIST_CELL).max(0.0);
+            let i = (f as usize).min(self.n[a] - 1);
+            idx[a] = i;
+            // The neighbourhood spans columns i-1..=i+1; a side at the grid's border is no limit.
+            if i >= 1 {
+                let side = self.origin[a] + (i - 1) as f32 * LIST_CELL;
+                margin_box = margin_box.min(lo[a] - side);
+                margin_c = margin_c.min(c[a] - side);
+            }
+            if i + 2 < self.n[a] {
+                let side = self.origin[a] + (i + 2) as f32 * LIST_CELL;
+                margin_box = margin_box.min(side - hi[a]);
+                margin_c = margin_c.min(side - c[a]);
+            }
+        }
+        let col = idx[0] * self.n[1] + idx[1];
+        (self.start[col] as usize, self.start[col + 1] as usize, margin_box, margin_c)
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The exact nearest voxel point of each query, as (index, squared distance), ties to the lower
+    /// index; in parallel over chunks of queries. Empty index: (0, infinity).
+    pub fn nearest(&self, queries: &[[f32; 3]]) -> Vec<(u32, f32)> {
+        let mut out = vec![(0u32, f32::INFINITY); queries.len()];
+        if self.points.is_empty() {
+            return out;
+        }
+        const CHUNK: usize = 8192;
+        out.par_chunks_mut(CHUNK).zip(queries.par_chunks(CHUNK)).for_each(|(o, q)| Batches::new(self).run(q, o));
+        out
+    }
+
+    /// Labels every query point from `labels` of its nearest voxel point (see the module docs for
+    /// the radius and the fallback).
+    pub fn broadcast(
+        &self,
+        labels: &[u16],
+        queries: &[[f32; 3]],
+        radius: f32,
+        fallback: Fallback,
+    ) -> (Vec<u16>, BroadcastStats) {
+        assert_eq!(self.points.len(), labels.len(), "one label a voxel point");
+        let r2 = radius * radius;
+        let mut stats = BroadcastStats { points: queries.len(), beyond_radius: 0 };
+        if self.points.is_empty() {
+            return (vec![IGNORE; queries.len()], stats);
+        }
+        let out = self
+            .nearest(queries)
+            .iter()
+            .map(|&(i, d2)| {
+                if d2 > r2 {
+                    stats.beyond_radius += 1;
+                    if fallback == Fallback::Ignore {
+                        return IGNORE;
+                    }
+                }
+                labels[i as usize]
+            })
+            .collect();
+        (out, stats)
+    }
+}
+
+/// A batch's queries and candidates, structure-of-arrays, and each query's best so far.
+struct Batches<'a> {
+    index: &'a VoxelIndex,
+    found: Vec<(u32, f32)>,
+    cx: Vec<f32>,
+    cy: Vec<f32>,
+    cz: Vec<f32>,
+    cid: Vec<u32>,
+    tmp: Vec<f32>,
+    qx: Vec<f32>,
+    qy: Vec<f32>,
+    qz: Vec<f32>,
+    best_d: Vec<f32>,
+    best_i: Vec<u32>,
+}
+
+impl<'a> Batches<'a> {
+    fn new(index: &'a VoxelIndex) -> Self {
+        Batches {
+            index,
+            found: Vec::new(),
+            cx: Vec::new(),
+            cy: Vec::new(),
+            cz: Vec::new(),
+            cid: Vec::new(),
+            tmp: Vec::new(),
+            qx: Vec::new(),
+            qy: Vec::new(),
+            qz: Vec::new(),
+            best_d: Vec::new(),
+            best_i: Vec::new(),
+        }
+    }
+
+    /// Every voxel point that can be the nearest of some point of the box lo..=hi, as candidates
+    /// (`cx`, `cy`, `cz`, `cid`); `prev`, a voxel point near the box (the previous batch's answer),
+    /// bounds the search where the lists do not serve.
+    fn gather(&mut self, lo: [f32; 3], hi: [f32; 3], prev: Option<u32>) {
+        let ix = self.index;
+        let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5, (lo[2] + hi[2]) * 0.5];
+        let h = 0.5 * dist2(lo, hi).sqrt();
+        let slack = 1e-5 * (1.0 + c[0].abs().max(c[1].abs()).max(c[2].abs()));
+        // Fast path: the centre column's neighbourhood list. Its nearest to c is c's nearest when
+        // closer than the margin from c to the neighbourhood's sides; every candidate of the box is
+        // in the list when the reach stays within the box's margin.
+        let (s, e, margin_box, margin_c) = ix.list_for(lo, hi);
+        self.tmp.clear();
+        self.tmp.resize((e - s).next_multiple_of(8), 0.0);
+        let list = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e]);
+        let d2c = list_pass(c, lo, hi, list, &mut self.tmp);
+        let dc = d2c.sqrt();
+        let u = dc + h + slack;
+        self.cx.clear();
+        self.cy.clear();
+        self.cz.clear();
+        self.cid.clear();
+        if dc + slack <= margin_c && u + slack <= margin_box {
+            let u2 = u * u;
+            for (b, d8) in self.tmp.chunks_exact(8).enumerate() {
+                let mut mask = 0u32;
+                for (l, &d) in d8.iter().enumerate() {
+                    mask |= ((d <= u2) as u32) << l;
+                }
+                while mask != 0 {
+                    let j = s + b * 8 + mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    self.cx.push(ix.lx[j]);
+                    self.cy.push(ix.ly[j]);
+                    self.cz.push(ix.lz[j]);
+                    self.cid.push(ix.lid[j]);
+                }
+            }
+            return;
+        }
+        // Slow path: a grid search bounded by the previous answer (or a coarse nearest search).
+        let mut d = prev.map_or(f32::INFINITY, |p| dist2(c, ix.points[p as usize]).sqrt());
+        if d > 4.0 * FINE_CELL {
+            d = ix.coarse.nearest(c, f32::INFINITY).expect("not empty").1.sqrt();
+        }
+        let u = d + h + slack;
+        let grid = if u > 4.0 * FINE_CELL { &ix.coarse } else { &ix.fine };
+        grid.within_box(lo, hi, u * u, &mut self.found);
+        // With the exact d(c) (c's nearest is among the candidates), keep those within the tighter reach.
+        let dc = self.found.iter().map(|&(i, _)| dist2(c, ix.points[i as usize])).fold(f32::INFINITY, f32::min);
+        let u = dc.sqrt() + h + slack;
+        let u2 = u * u;
+        for &(i, d2) in &self.found {
+            if d2 <= u2 {
+                let p = ix.points[i as usize];
+                self.cx.push(p[0]);
+                self.cy.push(p[1]);
+                self.cz.push(p[2]);
+                self.cid.push(i);
+            }
+        }
+    }
+
+    fn run(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+        let mut prev = None;
+        let mut i = 0;
+        while i < queries.len() {
+            let (mut lo, mut hi) = (queries[i], queries[i]);
+            let mut j = i + 1;
+            // Batches far from every voxel point (beyond the crop) may be longer: their candidates
+            // lie in a thin shell anyway.
+            let ext = prev.map_or(BATCH_EXTENT, |p: u32| {
+                (0.25 * dist2(queries[i], self.index.points[p as usize]).sqrt()).clamp(BATCH_EXTENT, 4.0 * BATCH_EXTENT)
+            });
+            while j < queries.len() && j - i < BATCH_MAX {
+                let q = queries[j];
+                let l2: [f32; 3] = std::array::from_fn(|a| lo[a].min(q[a]));
+                let h2: [f32; 3] = std::array::from_fn(|a| hi[a].max(q[a]));
+                if (0..3).any(|a| h2[a] - l2[a] > ext) {
+                    break;
+                }
+                (lo, hi) = (l2, h2);
+                j += 1;
+            }
+            self.gather(lo, hi, prev);
+            self.solve(&queries[i..j], &mut out[i..j]);
+            prev = Some(out[j - 1].0);
+            i = j;
+        }
+    }
+
+    /// Each query's nearest among the candidates: candidates in the outer loop, the batch's queries
+    /// (padded to whole vectors) in the inner one; a smaller (distance, index) pair replaces, so ties
+    /// keep the lower index.
+    fn solve(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+        let n = queries.len();
+        let padded = n.next_multiple_of(8);
+        for (v, a) in [(&mut self.qx, 0), (&mut self.qy, 1), (&mut self.qz, 2)] {
+            v.clear();
+            v.extend(queries.iter().map(|q| q[a]));
+            v.resize(padded, 0.0);
+        }
+        self.best_d.clear();
+        self.best_d.resize(padded, f32::INFINITY);
+        self.best_i.clear();
+        self.best_i.resize(padded, u32::MAX);
+        let cand = (&self.cx[..], &self.cy[..], &self.cz[..], &self.cid[..]);
+        let (q, b) = ((&self.qx[..], &self.qy[..], &self.qz[..]), (&mut self.best_d[..], &mut self.best_i[..]));
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked just above).
+                unsafe { solve_avx2(cand, q, b) };
+            } else {
+                solve_kernel(cand, q, b);
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        solve_kernel(cand, q, b);
+        for ((o, &d), &i) in out.iter_mut().zip(&self.best_d).zip(&self.best_i) {
+            *o = (i, d);
+        }
+    }
+}
+
+type Queries<'a> = (&'a [f32], &'a [f32], &'a [f32]);
+
+/// One pass over a neighbourhood list (a whole number of blocks of eight): each entry's squared
+/// distance to the box lo..=hi into `box_d2`, and the least squared distance to the point c
+/// (returned). Eight lanes a step.
+fn list_pass(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], list: Queries, box_d2: &mut [f32]) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { list_pass_avx2(c, lo, hi, list, box_d2) };
+        }
+    }
+    list_pass_kernel(c, lo, hi, list, box_d2)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn list_pass_avx2(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], list: Queries, box_d2: &mut [f32]) -> f32 {
+    list_pass_kernel(c, lo, hi, list, box_d2)
+}
+
+#[inline(always)]
+fn list_pass_kernel(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], (xs, ys, zs): Queries, box_d2: &mut [f32]) -> f32 {
+    let mut m = [f32::INFINITY; 8];
+    for (((x, y), z), out) in
+        xs.chunks_exact(8).zip(ys.chunks_exact(8)).zip(zs.chunks_exact(8)).zip(box_d2.chunks_exact_mut(8))
+    {
+        let mut b = [0f32; 8];
+        for l in 0..8 {
+            let p = [x[l], y[l], z[l]];
+            let d = dist2(c, p);
+            m[l] = if d < m[l] { d } else { m[l] };
+            let mut s = 0.0;
+            for a in 0..3 {
+                let t = (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0);
+                s += t * t;
+            }
+            b[l] = s;
+        }
+        out.copy_from_slice(&b);
+    }
+    m.iter().copied().fold(f32::INFINITY, |a, b| if b < a { b } else { a })
+}
+type Candidates<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [u32]);
+type Best<'a> = (&'a mut [f32], &'a mut [u32]);
+
+/// The inner loop of [`Batches::solve`], in plain Rust that the compiler vectorises: eight queries
+/// a block, held in registers while every candidate passes. Distances are [`dist2`]'s formula (no
+/// fused multiply-add, so every path rounds alike).
+#[inline(always)]
+fn solve_kernel((cx, cy, cz, cid): Candidates, (qx, qy, qz): Queries, (bd, bi): Best) {
+    for ((((x8, y8), z8), d8), i8) in qx
+        .chunks_exact(8)
+        .zip(qy.chunks_exact(8))
+        .zip(qz.chunks_exact(8))
+        .zip(bd.chunks_exact_mut(8))
+        .zip(bi.chunks_exact_mut(8))
+    {
+        let x: [f32; 8] = x8.try_into().expect("8 lanes");
+        let y: [f32; 8] = y8.try_into().expect("8 lanes");
+        let z: [f32; 8] = z8.try_into().expect("8 lanes");
+        let mut d: [f32; 8] = (&*d8).try_into().expect("8 lanes");
+        let mut i: [u32; 8] = (&*i8).try_into().expect("8 lanes");
+        for (((&px, &py), &pz), &ci) in cx.iter().zip(cy).zip(cz).zip(cid) {
+            let p = [px, py, pz];
+            for l in 0..8 {
+                let (dx, dy, dz) = (x[l] - p[0], y[l] - p[1], z[l] - p[2]);
+                let e = dx * dx + dy * dy + dz * dz;
+                let better = (e < d[l]) | ((e == d[l]) & (ci < i[l]));
+                let mask = (better as u32).wrapping_neg();
+                d[l] = f32::from_bits((e.to_bits() & mask) | (d[l].to_bits() & !mask));
+                i[l] = (ci & mask) | (i[l] & !mask);
+            }
+        }
+        d8.copy_from_slice(&d);
+        i8.copy_from_slice(&i);
+    }
+}
+
+/// [`solve_kernel`] compiled for AVX2 (eight queries a step).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn solve_avx2(cand: Candidates, q: Queries, b: Best) {
+    solve_kernel(cand, q, b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_points_equal_brute_force_along_a_ring_like_path() {
+        // Voxel points scattered on a plane; queries walk circles like a scan's rings, plus far points.
+        let mut s = 99u64;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let pts: Vec<[f32; 3]> = (0..800).map(|_| [r() * 40.0 - 20.0, r() * 40.0 - 20.0, r() * 2.0]).collect();
+        let mut queries = Vec::new();
+        for ring in 0..8 {
+            let rad = 3.0 + ring as f32 * 4.0;
+            for a in 0..2000 {
+                let t = a as f32 / 2000.0 * std::f32::consts::TAU;
+                queries.push([rad * t.cos(), rad * t.sin(), 0.3 * ring as f32]);
+            }
+        }
+        queries.extend([[100.0, 0.0, 0.0], [0.0, -70.0, 5.0], [pts[5][0], pts[5][1], pts[5][2]]]);
+        let index = VoxelIndex::new(&pts).unwrap();
+        let got = index.nearest(&queries);
+        for (q, &(i, d2)) in queries.iter().zip(&got) {
+            let mut best = (f32::INFINITY, 0u32);
+            for (j, p) in pts.iter().enumerate() {
+                let d = dist2(*q, *p);
+                if d < best.0 {
+                    best = (d, j as u32);
+                }
+            }
+            assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
+        }
+        let labels: Vec<u16> = (0..pts.len() as u16).map(|i| i % 7).collect();
+        let (l, stats) = index.broadcast(&labels, &queries, 5.0, Fallback::Ignore);
+        let beyond = got.iter().filter(|&&(_, d2)| d2 > 25.0).count();
+        assert!(beyond > 2);
+        assert_eq!(stats.beyond_radius, beyond);
+        assert_eq!(l[l.len() - 3], IGNORE);
+        assert_eq!(l[l.len() - 1], labels[5]);
+        let (l, _) = index.broadcast(&labels, &queries, 5.0, Fallback::Nearest);
+        assert_ne!(l[l.len() - 3], IGNORE);
+    }
+}

@@ -1,0 +1,738 @@
+//! The neighbour search: a uniform 3D cell grid with exact K-nearest-within-R ([`radius_knn`]),
+//! nearest-point and fixed-radius queries.
+//!
+//! [`NeighborGrid`] bins points into cubic cells held in one dense array, z fastest, so that the
+//! cells of an xy column over any z-range are one contiguous run of points. A query visits the
+//! columns ring by ring around its own (then, for far reaches, row by row), skips every column
+//! whose rectangle lies beyond the current bound and stops once a whole ring does, and in each
+//! column scans only the z-cells the bound still reaches. Results are exact: equal to brute force
+//! with squared distances computed by [`dist2`], ties broken to the lower point index. For the
+//! 0.5 m dense neighbourhoods it beats a KD-tree (`kiddo`) on build and query alike (see
+//! `benches/kernels.rs` and the crate README), so it is the only neighbour search of the crate.
+
+use crate::error::{Error, Result};
+use rayon::prelude::*;
+
+/// Squared Euclidean distance, the one formula every search and test uses.
+#[inline(always)]
+pub fn dist2(a: [f32; 3], b: [f32; 3]) -> f32 {
+    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    dx * dx + dy * dy + dz * dz
+}
+
+/// Sorts by (squared distance, index) in one integer comparison (squared distances are >= 0).
+#[inline(always)]
+fn pack(d2: f32, id: u32) -> u64 {
+    ((d2.to_bits() as u64) << 32) | id as u64
+}
+
+#[inline(always)]
+fn unpack(key: u64) -> (f32, u32) {
+    (f32::from_bits((key >> 32) as u32), key as u32)
+}
+
+/// Rings of columns searched around a query's own before the row sweep takes over.
+const RING_LIMIT: usize = 4;
+
+#[derive(Debug, Clone)]
+pub struct NeighborGrid {
+    origin: [f32; 3],
+    cell: f32,
+    inv_cell: f32,
+    /// Cells along x, y, z.
+    n: [usize; 3],
+    /// Slack added to every geometric bound so that rounding never prunes a point at the bound.
+    eps: f32,
+    /// Points of cell `(ix * ny + iy) * nz + iz` are `start[c]..start[c + 1]` of the arrays below.
+    start: Vec<u32>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    id: Vec<u32>,
+}
+
+/// The K nearest points within R of each query, row-major `[queries, k]`.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Neighbors {
+    pub k: usize,
+    /// Point indices, nearest first (ties to the lower index). Rows with fewer than K points within R
+    /// repeat the farthest one found; a row with none holds the nearest point at any distance.
+    pub idx: Vec<u32>,
+    /// Squared distances of `idx`.
+    pub d2: Vec<f32>,
+    /// True where the neighbour lies within R and is not a repeat.
+    pub valid: Vec<bool>,
+}
+
+impl Neighbors {
+    pub fn len(&self) -> usize {
+        self.idx.len().checked_div(self.k).unwrap_or(0)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.idx.is_empty()
+    }
+    /// Mean number of valid neighbours a query.
+    pub fn mean_valid(&self) -> f64 {
+        self.valid.iter().filter(|&&v| v).count() as f64 / self.len().max(1) as f64
+    }
+}
+
+impl NeighborGrid {
+    /// Bins `points` into cubic cells of `cell` metres (larger where the cloud's extent would need
+    /// more than about 16 cells a point; the search stays exact). Coordinates must be finite.
+    pub fn new(points: &[[f32; 3]], cell: f32) -> Result<NeighborGrid> {
+        if !(cell > 0.0 && cell.is_finite()) {
+            return Err(Error::input("", format!("neighbour grid cell must be positive, got {cell}")));
+        }
+        if points.len() >= u32::MAX as usize {
+            return Err(Error::input("", format!("{} points are more than a grid indexes", points.len())));
+        }
+        let (lo, mut hi) = if points.is_empty() {
+            ([0.0; 3], [0.0; 3])
+        } else {
+            crate::voxel::bounds(points).ok_or_else(|| crate::voxel::first_bad(points))?
+        };
+        let mut lo = lo;
+        // The z window: the bulk of the points (mean +- 4 sd); points outside it are clamped into the
+        // end cells, which keeps every search exact (a z-range below the window starts at cell 0).
+        if !points.is_empty() {
+            let (mut s1, mut s2) = (0f64, 0f64);
+            for p in points {
+                s1 += p[2] as f64;
+                s2 += (p[2] as f64) * (p[2] as f64);
+            }
+            let m = s1 / points.len() as f64;
+            let sd = (s2 / points.len() as f64 - m * m).max(0.0).sqrt();
+            lo[2] = lo[2].max((m - 4.0 * sd) as f32);
+            hi[2] = hi[2].min((m + 4.0 * sd) as f32).max(lo[2]);
+        }
+        let span: [f64; 3] = std::array::from_fn(|a| (hi[a] - lo[a]) as f64);
+        let max_cells = (8 * points.len()).clamp(1 << 16, 1 << 24) as f64;
+        let mut c = cell as f64;
+        while span.iter().map(|s| s / c + 1.0).product::<f64>() > max_cells {
+            c *= 1.25;
+        }
+        let cell = c as f32;
+        let n: [usize; 3] = std::array::from_fn(|a| (span[a] / c) as usize + 1);
+        let scale = lo
+            .iter()
+            .chain(&hi)
+            .chain(&[points.iter().fold(0f32, |m, p| m.max(p[2].abs()))])
+            .fold(cell, |m, v| m.max(v.abs()));
+        let cells = n[0] * n[1] * n[2];
+        let mut g = NeighborGrid {
+            origin: lo,
+            cell,
+            inv_cell: 1.0 / cell,
+            n,
+            eps: scale * 4e-6,
+            start: vec![0; cells + 1],
+            x: vec![0.0; points.len()],
+            y: vec![0.0; points.len()],
+            z: vec![0.0; points.len()],
+            id: vec![0; points.len()],
+        };
+        let of: Vec<u32> = points
+            .iter()
+            .map(|p| ((g.coord(p[0], 0) * n[1] + g.coord(p[1], 1)) * n[2] + g.coord(p[2], 2)) as u32)
+            .collect();
+        for &c in &of {
+            g.start[c as usize + 1] += 1;
+        }
+        let mut acc = 0u32;
+        for s in g.start.iter_mut() {
+            acc += *s;
+            *s = acc;
+        }
+        let mut fill = g.start.clone();
+        for (i, (&c, p)) in of.iter().zip(points).enumerate() {
+            let slot = fill[c as usize] as usize;
+            fill[c as usize] += 1;
+            (g.x[slot], g.y[slot], g.z[slot], g.id[slot]) = (p[0], p[1], p[2], i as u32);
+        }
+        Ok(g)
+    }
+
+    pub fn len(&self) -> usize {
+        self.id.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.id.is_empty()
+    }
+
+    /// The cell size actually used (larger than asked for a very wide cloud).
+    pub fn cell(&self) -> f32 {
+        self.cell
+    }
+
+    /// The cell coordinate of `v` along `axis`, clamped into the grid.
+    #[inline(always)]
+    fn coord(&self, v: f32, axis: usize) -> usize {
+        // Truncation is floor for the non-negative values that matter; negatives clamp to 0.
+        let c = (v - self.origin[axis]) * self.inv_cell;
+        if c <= 0.0 { 0 } else { (c as usize).min(self.n[axis] - 1) }
+    }
+
+    /// The x (axis 0) or y (axis 1) extent of cell row/column `i`.
+    #[inline(always)]
+    fn extent(&self, axis: usize, i: usize) -> (f32, f32) {
+        (self.origin[axis] + i as f32 * self.cell, self.origin[axis] + (i + 1) as f32 * self.cell)
+    }
+
+    /// Scans the points of column (ix, iy) that may lie within the visitor's bound of the query;
+    /// false when the column is out of reach (columns farther along the same row are too).
+    #[inline(always)]
+    fn scan_column<S: Shape, V: Visitor>(&self, q: &S, ix: usize, iy: usize, v: &mut V) -> bool {
+        let b2 = v.bound2();
+        let (x0, x1) = self.extent(0, ix);
+        let (y0, y1) = self.extent(1, iy);
+        let lb = q.rect_d2(x0, x1, y0, y1, self.eps);
+        if lb > b2 {
+            return false;
+        }
+        let dz = (b2 - lb).sqrt() + self.eps;
+        let (zlo, zhi) = q.z_range(dz);
+        let base = (ix * self.n[1] + iy) * self.n[2];
+        let (s, e) =
+            (self.start[base + self.coord(zlo, 2)] as usize, self.start[base + self.coord(zhi, 2) + 1] as usize);
+        // Eight distances at a time; only those within the bound reach the (branchy) visitor.
+        let mut j = s;
+        while j + 8 <= e {
+            let mut d = [0f32; 8];
+            for l in 0..8 {
+                d[l] = q.d2([self.x[j + l], self.y[j + l], self.z[j + l]]);
+            }
+            let b = v.bound2();
+            let mut mask = 0u32;
+            for (l, &dl) in d.iter().enumerate() {
+                mask |= ((dl <= b) as u32) << l;
+            }
+            while mask != 0 {
+                let l = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                v.visit(self.id[j + l], d[l]);
+            }
+            j += 8;
+        }
+        for j in j..e {
+            v.visit(self.id[j], q.d2([self.x[j], self.y[j], self.z[j]]));
+        }
+        true
+    }
+
+    /// Visits every point within `sqrt(v.bound2())` of the query (the bound must be finite; it may
+    /// shrink as points are seen), nearest columns first: rings of columns around the query's own
+    /// while they are few, then a row sweep over whatever the bound still reaches.
+    #[inline(always)]
+    fn search<S: Shape, V: Visitor>(&self, q: &S, v: &mut V) {
+        if self.id.is_empty() || !v.bound2().is_finite() {
+            return;
+        }
+        let c = q.center();
+        let fx = (c[0] - self.origin[0]) * self.inv_cell;
+        let fy = (c[1] - self.origin[1]) * self.inv_cell;
+        if fx >= 0.0 && fy >= 0.0 && fx < self.n[0] as f32 && fy < self.n[1] as f32 {
+            let (cx, cy) = (fx as usize, fy as usize);
+            // Distance from the query to the sides of its own column, less its own xy half-extent.
+            let (ox, oy) = (fx - cx as f32, fy - cy as f32);
+            let inner = ox.min(1.0 - ox).min(oy).min(1.0 - oy) * self.cell - q.half_xy() - self.eps;
+            for r in 0..RING_LIMIT {
+                if r > 0 {
+                    let lb = ((r - 1) as f32 * self.cell + inner).max(0.0);
+                    if lb * lb > v.bound2() {
+                        return; // every column left lies beyond the bound
+                    }
+                }
+                self.scan_ring(q, cx, cy, r, v);
+            }
+            self.sweep(q, cx, cy, RING_LIMIT, v);
+        } else {
+            self.sweep(q, self.coord(c[0], 0), self.coord(c[1], 1), 0, v);
+        }
+    }
+
+    /// Scans the columns at Chebyshev distance exactly r from (cx, cy).
+    #[inline(always)]
+    fn scan_ring<S: Shape, V: Visitor>(&self, q: &S, cx: usize, cy: usize, r: usize, v: &mut V) {
+        if r == 0 {
+            self.scan_column(q, cx, cy, v);
+            return;
+        }
+        let (nx, ny) = (self.n[0] as isize, self.n[1] as isize);
+        let (cx, cy, r) = (cx as isize, cy as isize, r as isize);
+        let (x0, x1) = ((cx - r).max(0), (cx + r).min(nx - 1));
+        for iy in [cy - r, cy + r] {
+            if (0..ny).contains(&iy) {
+                for ix in x0..=x1 {
+                    self.scan_column(q, ix as usize, iy as usize, v);
+                }
+            }
+        }
+        let (y0, y1) = ((cy - r + 1).max(0), (cy + r - 1).min(ny - 1));
+        for ix in [cx - r, cx + r] {
+            if (0..nx).contains(&ix) {
+                for iy in y0..=y1 {
+                    self.scan_column(q, ix as usize, iy as usize, v);
+                }
+            }
+        }
+    }
+
+    /// Row sweep from (cx, cy) outwards over every column within the bound, skipping the columns
+    /// within Chebyshev distance `skip - 1` of (cx, cy) (already scanned as rings).
+    fn sweep<S: Shape, V: Visitor>(&self, q: &S, cx: usize, cy: usize, skip: usize, v: &mut V) {
+        let row = |iy: usize, v: &mut V| -> bool {
+            let near = iy.abs_diff(cy) < skip;
+            let ok = |ix: usize, v: &mut V| -> bool {
+                if near && ix.abs_diff(cx) < skip {
+                    // Scanned as a ring; whether the row goes on is the column's reach.
+                    let (x0, x1) = self.extent(0, ix);
+                    let (y0, y1) = self.extent(1, iy);
+                    return q.rect_d2(x0, x1, y0, y1, self.eps) <= v.bound2();
+                }
+                self.scan_column(q, ix, iy, v)
+            };
+            if !ok(cx, v) {
+                return false;
+            }
+            for ix in cx + 1..self.n[0] {
+                if !ok(ix, v) {
+                    break;
+                }
+            }
+            for ix in (0..cx).rev() {
+                if !ok(ix, v) {
+                    break;
+                }
+            }
+            true
+        };
+        let mut up = if row(cy, v) { cy + 1 } else { self.n[1] };
+        let mut down = cy;
+        while up < self.n[1] || down > 0 {
+            if up < self.n[1] {
+                up = if row(up, v) { up + 1 } else { self.n[1] };
+            }
+            if down > 0 {
+                down = if row(down - 1, v) { down - 1 } else { 0 };
+            }
+        }
+    }
+
+    /// Squared distance from q to a point of the first non-empty cell found spiralling out from
+    /// q's cell (xy rings over the whole z extent): an upper bound of the nearest distance.
+    fn first_bound(&self, q: [f32; 3]) -> f32 {
+        if self.id.is_empty() {
+            return f32::INFINITY;
+        }
+        let cx = self.coord(q[0], 0) as isize;
+        let cy = self.coord(q[1], 1) as isize;
+        let (nx, ny) = (self.n[0] as isize, self.n[1] as isize);
+        let nz = self.n[2];
+        for r in 0..nx.max(ny) {
+            let mut best = f32::INFINITY;
+            for iy in (cy - r).max(0)..=(cy + r).min(ny - 1) {
+                let edge = iy == cy - r || iy == cy + r;
+                let step = if edge || r == 0 { 1 } else { 2 * r };
+                let mut ix = cx - r;
+                while ix <= cx + r {
+                    if (0..nx).contains(&ix) {
+                        let base = (ix as usize * self.n[1] + iy as usize) * nz;
+                        for j in self.start[base] as usize..self.start[base + nz] as usize {
+                            best = best.min(dist2(q, [self.x[j], self.y[j], self.z[j]]));
+                        }
+                    }
+                    ix += step;
+                }
+            }
+            if best.is_finite() {
+                return best;
+            }
+        }
+        f32::INFINITY
+    }
+
+    /// The nearest point to q (ties to the lower index) within `max_d2` (squared), if any.
+    pub fn nearest(&self, q: [f32; 3], max_d2: f32) -> Option<(u32, f32)> {
+        let bound = if max_d2.is_finite() { max_d2 } else { self.first_bound(q) };
+        let mut v = Nearest { best: u64::MAX, bound };
+        self.search(&Point(q), &mut v);
+        (v.best != u64::MAX).then(|| unpack(v.best)).map(|(d2, id)| (id, d2))
+    }
+
+    /// Every point within squared distance `r2` of q, as (index, squared distance), in no order.
+    pub fn within(&self, q: [f32; 3], r2: f32, out: &mut Vec<(u32, f32)>) {
+        out.clear();
+        self.search(&Point(q), &mut Within { r2, out });
+    }
+
+    /// Every point within squared distance `r2` of the box `lo..=hi` (per axis), as (index, squared
+    /// distance to the box), in no order.
+    pub fn within_box(&self, lo: [f32; 3], hi: [f32; 3], r2: f32, out: &mut Vec<(u32, f32)>) {
+        out.clear();
+        if self.id.is_empty() {
+            return;
+        }
+        let q = Cuboid { lo, hi };
+        let r = r2.sqrt() + self.eps;
+        let (ix0, ix1) = (self.coord(lo[0] - r, 0), self.coord(hi[0] + r, 0));
+        let (iy0, iy1) = (self.coord(lo[1] - r, 1), self.coord(hi[1] + r, 1));
+        if (ix1 - ix0 + 1) * (iy1 - iy0 + 1) > 64 {
+            self.search(&q, &mut Within { r2, out });
+            return;
+        }
+        // A small reach: one contiguous run of points a column of the rectangle, filtered without
+        // branches into `out` (written past its length, then cut back).
+        let (iz0, iz1) = (self.coord(lo[2] - r, 2), self.coord(hi[2] + r, 2));
+        let mut len = 0usize;
+        for ix in ix0..=ix1 {
+            let (x0, x1) = self.extent(0, ix);
+            for iy in iy0..=iy1 {
+                let (y0, y1) = self.extent(1, iy);
+                if q.rect_d2(x0, x1, y0, y1, self.eps) > r2 {
+                    continue;
+                }
+                let base = (ix * self.n[1] + iy) * self.n[2];
+                let (s, e) = (self.start[base + iz0] as usize, self.start[base + iz1 + 1] as usize);
+                if out.len() < len + (e - s) {
+                    out.resize(len + (e - s), (0, 0.0));
+                }
+                for j in s..e {
+                    let d2 = q.d2([self.x[j], self.y[j], self.z[j]]);
+                    out[len] = (self.id[j], d2);
+                    len += (d2 <= r2) as usize;
+                }
+            }
+        }
+        out.truncate(len);
+    }
+
+    /// The K nearest points within squared distance `r2` of q into `top` (sorted packed keys);
+    /// returns how many.
+    fn knn_into(&self, q: [f32; 3], r2: f32, top: &mut [u64]) -> usize {
+        let mut v = Knn { top, len: 0, bound: r2 };
+        self.search(&Point(q), &mut v);
+        v.len
+    }
+}
+
+/// What a grid search looks around: a point or an axis-aligned box.
+trait Shape {
+    fn center(&self) -> [f32; 3];
+    /// Largest half-extent in x or y (0 for a point).
+    fn half_xy(&self) -> f32;
+    /// Squared xy distance to the rectangle x0..x1 x y0..y1, less the slack `eps` an axis.
+    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32;
+    /// The z-range reachable within `dz`.
+    fn z_range(&self, dz: f32) -> (f32, f32);
+    /// Squared distance to a point.
+    fn d2(&self, p: [f32; 3]) -> f32;
+}
+
+struct Point([f32; 3]);
+
+impl Shape for Point {
+    #[inline(always)]
+    fn center(&self) -> [f32; 3] {
+        self.0
+    }
+    #[inline(always)]
+    fn half_xy(&self) -> f32 {
+        0.0
+    }
+    #[inline(always)]
+    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32 {
+        let q = self.0;
+        let dx = ((x0 - q[0]).max(q[0] - x1) - eps).max(0.0);
+        let dy = ((y0 - q[1]).max(q[1] - y1) - eps).max(0.0);
+        dx * dx + dy * dy
+    }
+    #[inline(always)]
+    fn z_range(&self, dz: f32) -> (f32, f32) {
+        (self.0[2] - dz, self.0[2] + dz)
+    }
+    #[inline(always)]
+    fn d2(&self, p: [f32; 3]) -> f32 {
+        dist2(self.0, p)
+    }
+}
+
+struct Cuboid {
+    lo: [f32; 3],
+    hi: [f32; 3],
+}
+
+impl Shape for Cuboid {
+    #[inline(always)]
+    fn center(&self) -> [f32; 3] {
+        [(self.lo[0] + self.hi[0]) * 0.5, (self.lo[1] + self.hi[1]) * 0.5, (self.lo[2] + self.hi[2]) * 0.5]
+    }
+    #[inline(always)]
+    fn half_xy(&self) -> f32 {
+        0.5 * (self.hi[0] - self.lo[0]).max(self.hi[1] - self.lo[1])
+    }
+    #[inline(always)]
+    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32 {
+        let dx = ((x0 - self.hi[0]).max(self.lo[0] - x1) - eps).max(0.0);
+        let dy = ((y0 - self.hi[1]).max(self.lo[1] - y1) - eps).max(0.0);
+        dx * dx + dy * dy
+    }
+    #[inline(always)]
+    fn z_range(&self, dz: f32) -> (f32, f32) {
+        (self.lo[2] - dz, self.hi[2] + dz)
+    }
+    #[inline(always)]
+    fn d2(&self, p: [f32; 3]) -> f32 {
+        let mut s = 0.0;
+        for a in 0..3 {
+            let d = (self.lo[a] - p[a]).max(p[a] - self.hi[a]).max(0.0);
+            s += d * d;
+        }
+        s
+    }
+}
+
+/// What a grid search does with each point it reaches.
+trait Visitor {
+    /// Squared distance beyond which points no longer matter.
+    fn bound2(&self) -> f32;
+    fn visit(&mut self, id: u32, d2: f32);
+}
+
+struct Nearest {
+    best: u64,
+    bound: f32,
+}
+
+impl Visitor for Nearest {
+    #[inline(always)]
+    fn bound2(&self) -> f32 {
+        self.bound
+    }
+    #[inline(always)]
+    fn visit(&mut self, id: u32, d2: f32) {
+        let key = pack(d2, id);
+        if d2 <= self.bound && key < self.best {
+            self.best = key;
+            self.bound = d2;
+        }
+    }
+}
+
+struct Within<'a> {
+    r2: f32,
+    out: &'a mut Vec<(u32, f32)>,
+}
+
+impl Visitor for Within<'_> {
+    #[inline(always)]
+    fn bound2(&self) -> f32 {
+        self.r2
+    }
+    #[inline(always)]
+    fn visit(&mut self, id: u32, d2: f32) {
+        if d2 <= self.r2 {
+            self.out.push((id, d2));
+        }
+    }
+}
+
+struct Knn<'a> {
+    top: &'a mut [u64],
+    len: usize,
+    bound: f32,
+}
+
+impl Visitor for Knn<'_> {
+    #[inline(always)]
+    fn bound2(&self) -> f32 {
+        self.bound
+    }
+    #[inline(always)]
+    fn visit(&mut self, id: u32, d2: f32) {
+        if d2 > self.bound {
+            return;
+        }
+        let k = self.top.len();
+        let key = pack(d2, id);
+        if self.len == k {
+            if key >= self.top[k - 1] {
+                return;
+            }
+            self.len -= 1;
+        }
+        let mut i = self.len;
+        while i > 0 && self.top[i - 1] > key {
+            self.top[i] = self.top[i - 1];
+            i -= 1;
+        }
+        self.top[i] = key;
+        self.len += 1;
+        if self.len == k {
+            self.bound = unpack(self.top[k - 1]).0;
+        }
+    }
+}
+
+/// For each query, its `k` nearest grid points within `radius` (exact; ties to the lower index),
+/// in parallel over queries in the current rayon pool. See [`Neighbors`] for the padding rules.
+pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f32) -> Neighbors {
+    let n = queries.len();
+    let mut out = Neighbors { k, idx: vec![0; n * k], d2: vec![0.0; n * k], valid: vec![false; n * k] };
+    if k == 0 || grid.is_empty() {
+        return out;
+    }
+    let r2 = radius * radius;
+    const CHUNK: usize = 256;
+    out.idx
+        .par_chunks_mut(CHUNK * k)
+        .zip(out.d2.par_chunks_mut(CHUNK * k))
+        .zip(out.valid.par_chunks_mut(CHUNK * k))
+        .enumerate()
+        .for_each(|(c, ((idx, d2), valid))| {
+            let rows = &queries[c * CHUNK..c * CHUNK + idx.len() / k];
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above).
+                    unsafe { knn_rows_avx2(grid, rows, k, r2, idx, d2, valid) };
+                    return;
+                }
+            }
+            knn_rows(grid, rows, k, r2, idx, d2, valid);
+        });
+    out
+}
+
+/// [`knn_rows`] compiled for AVX2 (same results: no fused multiply-add).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn knn_rows_avx2(
+    g: &NeighborGrid,
+    q: &[[f32; 3]],
+    k: usize,
+    r2: f32,
+    idx: &mut [u32],
+    d2: &mut [f32],
+    valid: &mut [bool],
+) {
+    knn_rows(g, q, k, r2, idx, d2, valid)
+}
+
+/// The rows of [`radius_knn`] for `queries`.
+#[inline(always)]
+fn knn_rows(
+    grid: &NeighborGrid,
+    queries: &[[f32; 3]],
+    k: usize,
+    r2: f32,
+    idx: &mut [u32],
+    d2: &mut [f32],
+    valid: &mut [bool],
+) {
+    let mut top = vec![0u64; k];
+    for (row, q) in queries.iter().enumerate() {
+        let mut found = grid.knn_into(*q, r2, &mut top);
+        let o = row * k;
+        if found == 0 {
+            // Nothing within R: hold the nearest point at any distance, marked invalid.
+            let (id, d) = grid.nearest(*q, f32::INFINITY).expect("grid is not empty");
+            top[0] = pack(d, id);
+            found = 1;
+        } else {
+            valid[o..o + found].fill(true);
+        }
+        for s in 0..k {
+            let (d, id) = unpack(top[s.min(found - 1)]);
+            idx[o + s] = id;
+            d2[o + s] = d;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
+        let mut s = seed;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        (0..n).map(|_| [r() * 4.0 - 2.0, r() * 4.0 - 2.0, r() * 1.0]).collect()
+    }
+
+    fn brute(points: &[[f32; 3]], q: [f32; 3], k: usize, r2: f32) -> Vec<(u32, f32)> {
+        let mut all: Vec<u64> =
+            (0..points.len()).map(|i| pack(dist2(q, points[i]), i as u32)).filter(|&key| unpack(key).0 <= r2).collect();
+        all.sort_unstable();
+        all.truncate(k);
+        all.into_iter().map(|key| (unpack(key).1, unpack(key).0)).collect()
+    }
+
+    #[test]
+    fn knn_within_radius_matches_brute_force_with_ties_and_padding() {
+        let mut pts = cloud(3000, 7);
+        // Exact ties: copies of a point at the same place, and points on a lattice.
+        pts.extend([[0.5, 0.5, 0.5]; 4]);
+        pts.extend((0..50).map(|i| [(i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.25]));
+        let queries: Vec<[f32; 3]> = cloud(300, 9).into_iter().chain([[0.5, 0.5, 0.5], [0.4, 0.2, 0.25]]).collect();
+        for cell in [0.1f32, 0.25, 0.7] {
+            let g = NeighborGrid::new(&pts, cell).unwrap();
+            let nb = radius_knn(&g, &queries, 16, 0.3);
+            for (qi, q) in queries.iter().enumerate() {
+                let bf = brute(&pts, *q, 16, 0.3 * 0.3);
+                let row = qi * 16..qi * 16 + 16;
+                let valid: Vec<bool> = nb.valid[row.clone()].to_vec();
+                assert_eq!(valid.iter().filter(|&&v| v).count(), bf.len());
+                for (s, (&i, &d)) in nb.idx[row.clone()].iter().zip(&nb.d2[row]).enumerate() {
+                    let (ei, ed) = if s < bf.len() { bf[s] } else { *bf.last().unwrap() };
+                    assert_eq!((i, d), (ei, ed), "query {qi} slot {s} cell {cell}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_and_within_match_brute_force_also_far_outside_the_grid() {
+        let pts = cloud(500, 3);
+        let g = NeighborGrid::new(&pts, 0.3).unwrap();
+        let mut queries = cloud(200, 11);
+        queries.extend([[40.0, 3.0, 1.0], [-30.0, -25.0, 5.0], [0.0, 0.0, 60.0], [1.0, 100.0, -3.0]]);
+        let mut out = Vec::new();
+        for q in &queries {
+            let bf = brute(&pts, *q, 1, f32::INFINITY)[0];
+            assert_eq!(g.nearest(*q, f32::INFINITY), Some(bf));
+            assert_eq!(g.nearest(*q, bf.1 * 0.999), None);
+            g.within(*q, 0.49, &mut out);
+            out.sort_unstable_by_key(|&(i, _)| i);
+            let expect: Vec<(u32, f32)> =
+                (0..pts.len()).map(|i| (i as u32, dist2(*q, pts[i]))).filter(|&(_, d)| d <= 0.49).collect();
+            assert_eq!(out, expect);
+        }
+    }
+
+    #[test]
+    fn a_query_with_nothing_in_reach_holds_the_nearest_point_marked_invalid() {
+        let pts = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]];
+        let g = NeighborGrid::new(&pts, 0.5).unwrap();
+        let nb = radius_knn(&g, &[[4.0, 0.0, 0.0]], 3, 0.5);
+        assert_eq!(nb.idx, vec![1, 1, 1]);
+        assert_eq!(nb.d2, vec![1.0, 1.0, 1.0]);
+        assert_eq!(nb.valid, vec![false; 3]);
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        assert!(NeighborGrid::new(&[[f32::NAN, 0.0, 0.0]], 0.5).is_err());
+        assert!(NeighborGrid::new(&[[0.0; 3]], 0.0).is_err());
+        let g = NeighborGrid::new(&[], 0.5).unwrap();
+        assert_eq!(g.nearest([0.0; 3], f32::INFINITY), None);
+        // A huge extent gets coarser cells instead of a huge allocation, and stays exact.
+        let g = NeighborGrid::new(&[[0.0; 3], [1e6, 1e6, 0.0]], 0.1).unwrap();
+        assert!(g.cell() > 100.0);
+        assert_eq!(g.nearest([9e5, 9e5, 0.0], f32::INFINITY).unwrap().0, 1);
+    }
+}

@@ -1,0 +1,213 @@
+//! One scan's network inputs: its global voxel cloud with the dense-neighbour descriptors, dense
+//! and sparse voxel labels, and the raw-point -> voxel map. This is what a cache entry holds and
+//! what training and prediction read, computed the same way for both.
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::neighbors::{NeighborGrid, radius_knn};
+use crate::pim::PointIdentity;
+use crate::sparse::{point_ranks, sample_sparse, voxel_targets};
+use crate::voxel::VoxelGrid;
+use gidseg_io::PointCloud;
+use gidseg_io::schema::IGNORE;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Marks a raw point that lies outside the crop (it has no voxel).
+pub const NO_VOXEL: u32 = u32::MAX;
+
+/// The network's view of one scan (or sub-map).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PreparedScan {
+    /// The scan's name (`00/000004`, or a file stem and tile).
+    pub name: String,
+    /// Global (0.2 m) voxel centroids, in the scan's frame.
+    pub xyz: Vec<[f32; 3]>,
+    pub intensity: Vec<f32>,
+    /// Dense-majority class of each voxel (IGNORE where none of its points is labelled).
+    pub labels: Vec<u16>,
+    /// Sparse training target of each voxel (IGNORE where none of its points is annotated).
+    pub targets: Vec<u16>,
+    /// Points of the local map in each voxel.
+    pub counts: Vec<u32>,
+    /// `[voxels, k]` indices into `dense_xyz` of the K nearest dense (0.1 m) voxel points within R
+    /// (see [`crate::neighbors::Neighbors`] for the padding).
+    pub nbr_idx: Vec<u32>,
+    /// `[voxels, k]` true for a neighbour within R that is no repeat.
+    pub nbr_valid: Vec<bool>,
+    /// `[voxels, k]` squared distances to the K nearest dense (0.1 m) voxel points within R.
+    pub dist2: Vec<f32>,
+    /// `[voxels, J*k]` point-identity features, kernel-major.
+    pub pim: Vec<f32>,
+    pub k: usize,
+    pub j: usize,
+    /// For each point of the scan itself (not of its accumulated neighbours): its global voxel, or
+    /// [`NO_VOXEL`] where it was cropped away or had a non-finite coordinate.
+    pub point_voxel: Vec<u32>,
+    /// Dense (0.1 m) voxel centroids and mean intensities, what `nbr_idx` points into.
+    pub dense_xyz: Vec<[f32; 3]>,
+    pub dense_intensity: Vec<f32>,
+}
+
+impl PreparedScan {
+    pub fn len(&self) -> usize {
+        self.xyz.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.xyz.is_empty()
+    }
+
+    /// Width of a point-identity row, J * K.
+    pub fn pim_dim(&self) -> usize {
+        self.j * self.k
+    }
+
+    /// Voxels that are training targets.
+    pub fn annotated(&self) -> usize {
+        self.targets.iter().filter(|&&t| t != IGNORE).count()
+    }
+}
+
+/// The seeded stream of a scan's sparse-label ranks: a pure function of the seed and the scan's
+/// name, so annotations do not depend on processing order or on which scans are accumulated.
+pub fn annotation_rng(seed: u64, scan: &str) -> ChaCha8Rng {
+    // FNV-1a of the name: stable across platforms and Rust versions (unlike std's hasher).
+    let h = scan.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3));
+    ChaCha8Rng::seed_from_u64(seed ^ h)
+}
+
+/// Input of [`prepare`]: the points of a local map in the frame of its centre scan.
+pub struct LocalMap<'a> {
+    pub cloud: &'a PointCloud,
+    /// Training class of each point (IGNORE for unlabelled/ignored); `None` for unlabelled data.
+    pub classes: Option<&'a [u16]>,
+    /// Sparse annotation of each point (IGNORE where not annotated); `None`: none.
+    pub sparse: Option<&'a [u16]>,
+    /// The first `center_points` points are the centre scan's own (the rest come from neighbours).
+    pub center_points: usize,
+}
+
+/// Crops, voxelises at both resolutions, finds the dense neighbours of every global voxel point and
+/// computes its point-identity features. `name` names the scan (and its errors).
+pub fn prepare(map: &LocalMap, cfg: &Config, name: &str) -> Result<PreparedScan> {
+    let cloud = map.cloud;
+    let r2 = cfg.accumulate.crop_radius * cfg.accumulate.crop_radius;
+    let keep: Vec<u32> = (0..cloud.len() as u32)
+        .filter(|&i| {
+            let p = cloud.xyz[i as usize];
+            p.iter().all(|c| c.is_finite()) && p[0] * p[0] + p[1] * p[1] < r2
+        })
+        .collect();
+    if keep.is_empty() {
+        return Err(Error::input(name, "no finite point within the crop radius"));
+    }
+    let xyz: Vec<[f32; 3]> = keep.iter().map(|&i| cloud.xyz[i as usize]).collect();
+    let intensity: Vec<f32> = keep.iter().map(|&i| cloud.intensity[i as usize]).collect();
+    let pick = |v: Option<&[u16]>| -> Vec<u16> {
+        v.map_or_else(|| vec![IGNORE; keep.len()], |v| keep.iter().map(|&i| v[i as usize]).collect())
+    };
+    let (classes, sparse) = (pick(map.classes), pick(map.sparse));
+    let dense = VoxelGrid::new(&xyz, Some(&intensity), cfg.voxel.dense).map_err(|e| e.at(name))?;
+    let global = VoxelGrid::new(&xyz, Some(&intensity), cfg.voxel.global).map_err(|e| e.at(name))?;
+    let grid = NeighborGrid::new(&dense.centroids, cfg.neighbors.radius).map_err(|e| e.at(name))?;
+    let k = cfg.neighbors.k;
+    let nb = radius_knn(&grid, &global.centroids, k, cfg.neighbors.radius);
+    let identity = PointIdentity::new(cfg.pim.gammas.clone());
+    let pim = identity.features(&nb.d2, k);
+    let mut point_voxel = vec![NO_VOXEL; map.center_points];
+    for (kept, &i) in keep.iter().enumerate() {
+        if (i as usize) < map.center_points {
+            point_voxel[i as usize] = global.point_voxel[kept];
+        }
+    }
+    Ok(PreparedScan {
+        name: name.to_string(),
+        labels: global.majority(&classes),
+        targets: voxel_targets(&global, &sparse),
+        counts: global.counts,
+        xyz: global.centroids,
+        intensity: global.intensity,
+        nbr_idx: nb.idx,
+        nbr_valid: nb.valid,
+        dist2: nb.d2,
+        pim,
+        k,
+        j: identity.kernels(),
+        point_voxel,
+        dense_xyz: dense.centroids,
+        dense_intensity: dense.intensity,
+    })
+}
+
+/// The sparse annotation of a scan's points from its dense classes, by the config's ratio.
+pub fn sparse_annotation(classes: &[u16], cfg: &Config, scan: &str) -> Vec<u16> {
+    if cfg.sparse.ratio >= 1.0 {
+        return classes.to_vec();
+    }
+    let ranks = point_ranks(classes.len(), &mut annotation_rng(cfg.seed, scan));
+    sample_sparse(classes, &ranks, cfg.sparse.ratio)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 10 m x 10 m ground plane of points every 5 cm, class 0, and a 0.5 m cube of class 1.
+    fn scene() -> (PointCloud, Vec<u16>) {
+        let mut c = PointCloud::default();
+        let mut classes = Vec::new();
+        for i in 0..200 {
+            for j in 0..200 {
+                c.xyz.push([i as f32 * 0.05 - 5.0, j as f32 * 0.05 - 5.0, 0.0]);
+                c.intensity.push(0.2);
+                classes.push(0);
+            }
+        }
+        for i in 0..10 {
+            for j in 0..10 {
+                for k in 1..10 {
+                    c.xyz.push([2.0 + i as f32 * 0.05, 2.0 + j as f32 * 0.05, k as f32 * 0.05]);
+                    c.intensity.push(0.8);
+                    classes.push(1);
+                }
+            }
+        }
+        c.xyz.push([100.0, 0.0, 0.0]); // beyond the crop
+        c.intensity.push(0.0);
+        classes.push(0);
+        (c, classes)
+    }
+
+    #[test]
+    fn a_prepared_scan_has_consistent_shapes_and_labels() {
+        let (cloud, classes) = scene();
+        let cfg = Config::default();
+        let sparse = sparse_annotation(&classes, &cfg, "00/000000");
+        let map =
+            LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&sparse), center_points: cloud.len() };
+        let p = prepare(&map, &cfg, "scene").unwrap();
+        let n = p.xyz.len();
+        // The plane fills 50 x 50 voxels; the cube (2.0-2.45 m, z 0.05-0.45) adds 3 x 3 columns of two
+        // voxels above the plane's layer.
+        assert_eq!(n, 50 * 50 + 18);
+        assert_eq!((p.dist2.len(), p.pim.len()), (n * 16, n * 64));
+        assert_eq!(p.point_voxel.len(), cloud.len());
+        assert_eq!(*p.point_voxel.last().unwrap(), NO_VOXEL);
+        assert!(p.labels.iter().all(|&l| l <= 1));
+        let annotated = p.targets.iter().filter(|&&t| t != IGNORE).count();
+        // 16 plane points a voxel at 5 %: 1 - 0.95^16 = 56 % of the voxels hold an annotated point.
+        assert!(annotated > n * 2 / 5 && annotated < n * 7 / 10, "{annotated} of {n} voxels annotated");
+        // A voxel's features come from real dense neighbours: the nearest is within a dense voxel.
+        assert!(p.dist2.chunks(16).all(|d| d[0] < 0.1 * 0.1 * 3.0));
+        assert!(p.pim.iter().all(|&f| (0.0..=1.0).contains(&f)));
+    }
+
+    #[test]
+    fn annotations_are_seeded_by_scan_name() {
+        let classes: Vec<u16> = (0..5000).map(|i| (i % 3) as u16).collect();
+        let cfg = Config::default();
+        assert_eq!(sparse_annotation(&classes, &cfg, "a"), sparse_annotation(&classes, &cfg, "a"));
+        assert_ne!(sparse_annotation(&classes, &cfg, "a"), sparse_annotation(&classes, &cfg, "b"));
+    }
+}

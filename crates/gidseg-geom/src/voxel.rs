@@ -1,0 +1,395 @@
+//! `VoxelGrid`: points binned into cubes of one size, in linear time, with per-voxel centroids.
+//!
+//! The one voxel implementation, used for the dense (0.1 m) and the global (0.2 m) clouds. A point p
+//! falls into voxel `floor(p * (1 / size))` per axis (f32). The integer cell coordinates are packed
+//! into one key (x most significant, then y, then z). Consecutive points with the same key are first
+//! merged into runs (a scan's points come ring by ring, so neighbours in the file are neighbours in
+//! space and a 0.1 m voxel's points mostly arrive together), the runs are radix sorted by key
+//! ([`crate::radix`]; twice as fast as a hash map, see `benches/kernels.rs`), and each group of equal keys is
+//! a voxel. Voxels are therefore numbered in key order, independent of the input's point order.
+//! Per voxel: the centroid of its points' xyz (summed in f64), [`VoxelGrid::mean`] of any per-point
+//! value (intensity), [`VoxelGrid::majority`] of labels, and the point -> voxel map.
+
+use crate::error::{Error, Result};
+use gidseg_io::schema::IGNORE;
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct VoxelGrid {
+    /// Edge length of a voxel, metres.
+    pub size: f32,
+    /// Centroid of each voxel's points.
+    pub centroids: Vec<[f32; 3]>,
+    /// Mean intensity of each voxel's points (empty when built without intensity).
+    pub intensity: Vec<f32>,
+    /// Points in each voxel.
+    pub counts: Vec<u32>,
+    /// `point_voxel[i]`: the voxel holding input point i.
+    pub point_voxel: Vec<u32>,
+}
+
+/// Temporaries of [`VoxelGrid::new`], kept per thread so that a run over many scans does not hand
+/// megabytes back to the allocator (and take page faults for them again) for every scan.
+#[derive(Default)]
+struct Scratch {
+    run_key: Vec<u64>,
+    run_start: Vec<u32>,
+    run_sum: Vec<[f64; 4]>,
+    run_voxel: Vec<u32>,
+    packed: Vec<u64>,
+    packed_buf: Vec<u64>,
+    wide: Vec<u128>,
+    wide_buf: Vec<u128>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::new(Scratch::default());
+}
+
+/// `floor(x)` as an integer without a libm call (x86-64's baseline has no SSE4.1 `roundps`).
+///
+/// # Safety
+/// `x` must be finite and within the i32 range.
+#[inline(always)]
+unsafe fn floor_i32(x: f32) -> i32 {
+    // SAFETY: the caller guarantees a finite x within the i32 range.
+    let t = unsafe { x.to_int_unchecked::<i32>() };
+    t - ((t as f32) > x) as i32
+}
+
+/// Axis-aligned bounds of points, `None` when a coordinate is not finite (then `first_bad` names it).
+/// Vectorisable: four points (twelve lanes) a step.
+pub(crate) fn bounds(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+    let flat = xyz.as_flattened();
+    let mut lo = [f32::INFINITY; 12];
+    let mut hi = [f32::NEG_INFINITY; 12];
+    let mut finite = true;
+    let chunks = flat.chunks_exact(12);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for j in 0..12 {
+            let v = c[j];
+            lo[j] = if v < lo[j] { v } else { lo[j] };
+            hi[j] = if v > hi[j] { v } else { hi[j] };
+            finite &= v.is_finite();
+        }
+    }
+    for (j, &v) in rest.iter().enumerate() {
+        lo[j] = if v < lo[j] { v } else { lo[j] };
+        hi[j] = if v > hi[j] { v } else { hi[j] };
+        finite &= v.is_finite();
+    }
+    if !finite {
+        return None;
+    }
+    let mut l = [f32::INFINITY; 3];
+    let mut h = [f32::NEG_INFINITY; 3];
+    for j in 0..12 {
+        l[j % 3] = l[j % 3].min(lo[j]);
+        h[j % 3] = h[j % 3].max(hi[j]);
+    }
+    Some((l, h))
+}
+
+/// The first point with a non-finite coordinate, as an error.
+pub(crate) fn first_bad(xyz: &[[f32; 3]]) -> Error {
+    let i = xyz.iter().position(|p| !p.iter().all(|c| c.is_finite())).unwrap_or(0);
+    Error::input("", format!("point {i} has a non-finite coordinate {:?}", xyz.get(i)))
+}
+
+/// Per-axis integer bounds of the cells the points fall into.
+struct CellBounds {
+    min: [i32; 3],
+    bits: [u32; 3],
+}
+
+fn cell_bounds(xyz: &[[f32; 3]], inv: f32) -> Result<CellBounds> {
+    let (lo, hi) = bounds(xyz).ok_or_else(|| first_bad(xyz))?;
+    let mut min = [0i32; 3];
+    let mut bits = [0u32; 3];
+    for a in 0..3 {
+        // floor(p * inv) is monotonic in p, so the bounds of the cells are the cells of the bounds.
+        let (c0, c1) = ((lo[a] * inv).floor(), (hi[a] * inv).floor());
+        if c0 < -(2f32.powi(30)) || c1 >= 2f32.powi(30) {
+            return Err(Error::input(
+                "",
+                format!("extent {}..{} m on axis {a} is too large for {} m voxels", lo[a], hi[a], 1.0 / inv),
+            ));
+        }
+        min[a] = c0 as i32;
+        let span = (c1 as i64 - c0 as i64) as u64;
+        bits[a] = 64 - span.leading_zeros();
+    }
+    if bits.iter().sum::<u32>() > 64 {
+        return Err(Error::input(
+            "",
+            format!("extent {lo:?}..{hi:?} m holds more than 2^64 voxels of {} m", 1.0 / inv),
+        ));
+    }
+    Ok(CellBounds { min, bits })
+}
+
+impl VoxelGrid {
+    /// Bins `xyz` into voxels of edge `size`, averaging `intensity` too where given. Every
+    /// coordinate must be finite (drop the others first).
+    pub fn new(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32) -> Result<VoxelGrid> {
+        if !(size > 0.0 && size.is_finite()) {
+            return Err(Error::input("", format!("voxel size must be positive, got {size}")));
+        }
+        let n = xyz.len();
+        if n >= u32::MAX as usize {
+            return Err(Error::input("", format!("{n} points are more than a voxel grid indexes")));
+        }
+        if let Some(i) = intensity
+            && i.len() != n
+        {
+            return Err(Error::input("", format!("{} intensities for {n} points", i.len())));
+        }
+        if n == 0 {
+            return Ok(VoxelGrid { size, ..Default::default() });
+        }
+        let inv = 1.0 / size;
+        let b = cell_bounds(xyz, inv)?;
+        SCRATCH.with(|s| Ok(Self::build(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
+    }
+
+    fn build(
+        xyz: &[[f32; 3]],
+        intensity: Option<&[f32]>,
+        size: f32,
+        inv: f32,
+        b: &CellBounds,
+        s: &mut Scratch,
+    ) -> Self {
+        let n = xyz.len();
+        let (sy, sz) = ((b.bits[1] + b.bits[2]) as u64, b.bits[2] as u64);
+        let key_bits = b.bits[0] + b.bits[1] + b.bits[2];
+        // SAFETY (floor_i32): cell_bounds checked every coordinate finite and p * inv within +-2^30.
+        let key_of = |p: &[f32; 3]| -> u64 {
+            let c = |a: usize| (unsafe { floor_i32(p[a] * inv) } - b.min[a]) as u32 as u64;
+            (c(0) << sy) | (c(1) << sz) | c(2)
+        };
+        let mut grid = VoxelGrid { size, point_voxel: vec![0; n], ..Default::default() };
+        // Runs of consecutive points with one key, compacted without branches; point_voxel holds
+        // each point's run until the runs have voxels.
+        s.run_key.clear();
+        s.run_key.resize(n, 0);
+        s.run_start.clear();
+        s.run_start.resize(n + 1, 0);
+        let mut runs = 0usize;
+        let mut last = !key_of(&xyz[0]);
+        for (i, p) in xyz.iter().enumerate() {
+            let k = key_of(p);
+            s.run_key[runs] = k;
+            s.run_start[runs] = i as u32;
+            runs += (k != last) as usize;
+            grid.point_voxel[i] = runs as u32 - 1;
+            last = k;
+        }
+        s.run_key.truncate(runs);
+        s.run_start.truncate(runs);
+        s.run_start.push(n as u32);
+        // Sums of each run (f64; intensity in the fourth lane).
+        s.run_sum.clear();
+        s.run_sum.resize(runs, [0.0; 4]);
+        for (r, sum) in s.run_sum.iter_mut().enumerate() {
+            for i in s.run_start[r] as usize..s.run_start[r + 1] as usize {
+                let p = xyz[i];
+                sum[0] += p[0] as f64;
+                sum[1] += p[1] as f64;
+                sum[2] += p[2] as f64;
+                sum[3] += intensity.map_or(0.0, |int| int[i] as f64);
+            }
+        }
+        // Runs sorted by key, packed with their index in one u64 where that fits, else in a u128.
+        let idx_bits = 64 - ((runs - 1) as u64).leading_zeros().min(63);
+        let narrow = key_bits + idx_bits <= 64;
+        let mask = (1u64 << idx_bits) - 1;
+        if narrow {
+            s.packed.clear();
+            s.packed.extend(s.run_key.iter().enumerate().map(|(r, &k)| (k << idx_bits) | r as u64));
+            crate::radix::sort_by_key(&mut s.packed, &mut s.packed_buf, key_bits, |x| x >> idx_bits);
+        } else {
+            s.wide.clear();
+            s.wide.extend(s.run_key.iter().enumerate().map(|(r, &k)| ((k as u128) << 32) | r as u128));
+            crate::radix::sort_by_key(&mut s.wide, &mut s.wide_buf, key_bits, |x| (x >> 32) as u64);
+        }
+        let sorted = |i: usize| -> (u64, usize) {
+            if narrow {
+                (s.packed[i] >> idx_bits, (s.packed[i] & mask) as usize)
+            } else {
+                ((s.wide[i] >> 32) as u64, s.wide[i] as u32 as usize)
+            }
+        };
+        // Voxels in key order: sums over their runs and each run's voxel.
+        s.run_voxel.clear();
+        s.run_voxel.resize(runs, 0);
+        let mut i = 0;
+        while i < runs {
+            let k = sorted(i).0;
+            let v = grid.centroids.len() as u32;
+            let (mut sum, mut count) = ([0f64; 4], 0u32);
+            while i < runs {
+                let (ki, r) = sorted(i);
+                if ki != k {
+                    break;
+                }
+                for a in 0..4 {
+                    sum[a] += s.run_sum[r][a];
+                }
+                count += s.run_start[r + 1] - s.run_start[r];
+                s.run_voxel[r] = v;
+                i += 1;
+            }
+            let c = count as f64;
+            grid.centroids.push([(sum[0] / c) as f32, (sum[1] / c) as f32, (sum[2] / c) as f32]);
+            if intensity.is_some() {
+                grid.intensity.push((sum[3] / c) as f32);
+            }
+            grid.counts.push(count);
+        }
+        for pv in grid.point_voxel.iter_mut() {
+            *pv = s.run_voxel[*pv as usize];
+        }
+        grid
+    }
+
+    pub fn len(&self) -> usize {
+        self.centroids.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.centroids.is_empty()
+    }
+
+    /// Input point indices grouped by voxel (voxel v's are `order[start[v]..start[v + 1]]`, in input
+    /// order), by a counting sort of the point -> voxel map.
+    pub fn grouped(&self) -> (Vec<u32>, Vec<u32>) {
+        let mut start = vec![0u32; self.len() + 1];
+        for (v, &c) in self.counts.iter().enumerate() {
+            start[v + 1] = start[v] + c;
+        }
+        let mut fill = start.clone();
+        let mut order = vec![0u32; self.point_voxel.len()];
+        for (i, &v) in self.point_voxel.iter().enumerate() {
+            order[fill[v as usize] as usize] = i as u32;
+            fill[v as usize] += 1;
+        }
+        (order, start)
+    }
+
+    /// The mean of a per-point value over each voxel's points (mean intensity), summed in f64.
+    pub fn mean(&self, values: &[f32]) -> Vec<f32> {
+        assert_eq!(values.len(), self.point_voxel.len(), "one value a point");
+        let mut sum = vec![0f64; self.len()];
+        for (&v, &x) in self.point_voxel.iter().zip(values) {
+            sum[v as usize] += x as f64;
+        }
+        sum.iter().zip(&self.counts).map(|(s, &c)| (s / c as f64) as f32).collect()
+    }
+
+    /// The majority label of each voxel: the most frequent label among its labelled points, ties to
+    /// the lower id; [`IGNORE`] only where none of its points is labelled (`labels[i] == IGNORE`).
+    pub fn majority(&self, labels: &[u16]) -> Vec<u16> {
+        assert_eq!(labels.len(), self.point_voxel.len(), "one label a point");
+        let top = labels.iter().filter(|&&l| l != IGNORE).max().map_or(0, |&m| m as usize + 1);
+        let mut counts = vec![0u32; top];
+        let (order, start) = self.grouped();
+        (0..self.len())
+            .map(|v| {
+                let pts = &order[start[v] as usize..start[v + 1] as usize];
+                let (mut best, mut best_count) = (IGNORE, 0u32);
+                for &i in pts {
+                    let l = labels[i as usize];
+                    if l == IGNORE {
+                        continue;
+                    }
+                    let c = &mut counts[l as usize];
+                    *c += 1;
+                    if *c > best_count || (*c == best_count && l < best) {
+                        best = l;
+                        best_count = *c;
+                    }
+                }
+                for &i in pts {
+                    let l = labels[i as usize];
+                    if l != IGNORE {
+                        counts[l as usize] = 0;
+                    }
+                }
+                best
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centroids_counts_and_point_map_on_a_hand_made_cloud() {
+        // Two points in voxel (0,0,0), one in (1,0,0), one in (-1,0,0) at 0.5 m.
+        let xyz = [[0.1, 0.1, 0.1], [0.3, 0.2, 0.4], [0.6, 0.0, 0.0], [-0.2, 0.1, 0.1]];
+        let g = VoxelGrid::new(&xyz, None, 0.5).unwrap();
+        assert_eq!(g.len(), 3);
+        // Key order: x cell -1, 0, 1.
+        assert_eq!(g.counts, vec![1, 2, 1]);
+        assert_eq!(g.point_voxel, vec![1, 1, 2, 0]);
+        let c = g.centroids[1];
+        for (a, e) in c.iter().zip([0.2, 0.15, 0.25]) {
+            assert!((a - e).abs() < 1e-6, "{c:?}");
+        }
+        assert_eq!(g.centroids[0], [-0.2, 0.1, 0.1]);
+        let (order, start) = g.grouped();
+        assert_eq!(&order[start[1] as usize..start[2] as usize], &[0, 1]);
+        let m = g.mean(&[0.2, 0.4, 0.9, 1.0]);
+        assert!((m[1] - 0.3).abs() < 1e-6 && m[2] == 0.9 && m[0] == 1.0);
+    }
+
+    #[test]
+    fn floor_binning_puts_boundary_points_in_the_upper_voxel() {
+        let g = VoxelGrid::new(&[[0.0, 0.0, 0.0], [-1e-6, 0.0, 0.0], [0.2, 0.0, 0.0]], None, 0.2).unwrap();
+        assert_eq!(g.len(), 3);
+    }
+
+    #[test]
+    fn majority_ties_go_to_the_lower_id_and_ignore_only_when_unlabelled() {
+        // Voxel A: labels 5,3,5,3 (tie 3/5 -> 3) and two ignored; voxel B: all ignored; voxel C: 7,IGNORE,IGNORE -> 7.
+        let mut xyz = vec![[0.05f32, 0.05, 0.05]; 6];
+        xyz.extend([[1.05, 0.05, 0.05]; 2]);
+        xyz.extend([[2.05, 0.05, 0.05]; 3]);
+        let labels = [5, IGNORE, 3, 5, IGNORE, 3, IGNORE, IGNORE, IGNORE, 7, IGNORE];
+        let g = VoxelGrid::new(&xyz, None, 0.1).unwrap();
+        assert_eq!(g.majority(&labels), vec![3, IGNORE, 7]);
+        // A clear majority wins regardless of order; the lower id only breaks ties.
+        let g2 = VoxelGrid::new(&[[0.0; 3]; 5], None, 0.1).unwrap();
+        assert_eq!(g2.majority(&[9, 2, 9, 2, 9]), vec![9]);
+        assert_eq!(g2.majority(&[9, 2, 9, 2, IGNORE]), vec![2]);
+    }
+
+    #[test]
+    fn bad_input_is_an_error_not_a_panic() {
+        assert!(VoxelGrid::new(&[[0.0, f32::NAN, 0.0]], None, 0.1).unwrap_err().to_string().contains("point 0"));
+        assert!(VoxelGrid::new(&[[0.0; 3]], None, 0.0).is_err());
+        assert!(
+            VoxelGrid::new(&[[0.0; 3], [1e30, 0.0, 0.0]], None, 0.1).unwrap_err().to_string().contains("too large")
+        );
+        assert!(VoxelGrid::new(&[[0.0; 3], [1e4, 1e4, 1e4]], None, 1e-5).unwrap_err().to_string().contains("2^64"));
+        assert!(VoxelGrid::new(&[], None, 0.1).unwrap().is_empty());
+    }
+
+    #[test]
+    fn wide_extents_take_the_u128_path_and_agree() {
+        // 900 m at 1 mm voxels needs 20 bits an axis: 60 key bits, more than one u64 holds with the index.
+        let xyz: Vec<[f32; 3]> = (0..1000)
+            .map(|i| [(i % 10) as f32 * 100.0, (i / 10 % 10) as f32 * 100.0, (i / 100) as f32 * 100.0])
+            .collect();
+        let g = VoxelGrid::new(&xyz, None, 0.001).unwrap();
+        assert_eq!(g.len(), 1000);
+        for (i, &v) in g.point_voxel.iter().enumerate() {
+            assert_eq!(g.centroids[v as usize], xyz[i]);
+        }
+        // Key order is x-major.
+        assert!(g.centroids.windows(2).all(|w| w[0][0] <= w[1][0]));
+    }
+}

@@ -1,0 +1,173 @@
+//! The dataset cache's skip / redo / resume rules on a small made-up SemanticKITTI dataset.
+
+use gidseg_geom::cache::{self, Dataset, Entry, Manifest, Outcome, Summary};
+use gidseg_geom::config::Config;
+use gidseg_io::kitti::{self, Calibration, Sequence};
+use gidseg_io::{PointCloud, Transform};
+use std::path::Path;
+
+/// Three scans of 3000 points: a ground disc, a wall and a pole, labelled road / building / pole.
+fn scan(seed: u64) -> PointCloud {
+    let mut s = seed.wrapping_mul(2862933555777941757).wrapping_add(3037000493);
+    let mut r = move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let mut c = PointCloud { labels: Some(Vec::new()), ..Default::default() };
+    for i in 0..3000 {
+        let (p, l) = match i % 3 {
+            0 => ([r() * 30.0 - 15.0, r() * 30.0 - 15.0, -1.7], 40),
+            1 => ([8.0 + r() * 0.1, r() * 10.0 - 5.0, r() * 4.0 - 1.7], 50),
+            _ => ([-3.0 + r() * 0.1, 2.0 + r() * 0.1, r() * 5.0 - 1.7], 80),
+        };
+        c.xyz.push(p);
+        c.intensity.push(r());
+        c.labels.as_mut().unwrap().push(l);
+    }
+    c
+}
+
+fn write_dataset(root: &Path) -> Sequence {
+    let seq = Sequence::new(root, "00");
+    for t in 0..3 {
+        let c = scan(t);
+        let name = format!("{t:06}");
+        kitti::write_scan(&seq.scan_path(&name), &c).unwrap();
+        kitti::write_label_file(&seq.label_path(&name), c.labels.as_ref().unwrap()).unwrap();
+    }
+    let poses: Vec<Transform> =
+        (0..3).map(|t| Transform::from_yaw_translation(0.0, [0.0, 0.0, t as f64 * 0.8])).collect();
+    kitti::write_poses(&seq.poses_path(), &poses).unwrap();
+    kitti::write_calib(&seq.calib_path(), &Calibration::kitti_default()).unwrap();
+    seq
+}
+
+fn run(root: &Path, out: &Path, cfg: &Config) -> Summary {
+    let units = cache::discover(Dataset::SemanticKitti, root, None, cfg).unwrap();
+    cache::run(&units, Dataset::SemanticKitti, cfg, out, &|_| {}).unwrap()
+}
+
+fn single() -> Config {
+    let mut cfg = Config::default();
+    cfg.accumulate.window = 0;
+    cfg
+}
+
+/// A fresh dataset and cache folder (kept alive by the returned TempDir), processed once.
+fn fresh(cfg: &Config) -> (tempfile::TempDir, std::path::PathBuf, std::path::PathBuf, Sequence, Summary) {
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out) = (dir.path().join("data"), dir.path().join("cache"));
+    let seq = write_dataset(&root);
+    let first = run(&root, &out, cfg);
+    (dir, root, out, seq, first)
+}
+
+#[test]
+fn a_rerun_skips_what_is_current_and_redoes_what_changed() {
+    let cfg = single();
+    let (_dir, root, out, seq, s) = fresh(&cfg);
+    assert_eq!((s.units, s.done, s.skipped, s.entries), (3, 3, 0, 3), "{s:?}");
+    assert!(s.failed.is_empty());
+    let m = Manifest::read(&out).unwrap();
+    assert_eq!(m.entries.len(), 3);
+    assert_eq!(m.config_hash, cfg.hash());
+    // Everything current: all skipped.
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.skipped), (0, 3));
+    // A changed config redoes everything.
+    let mut other = cfg.clone();
+    other.seed = 7;
+    let s = run(&root, &out, &other);
+    assert_eq!((s.done, s.skipped), (3, 0));
+    // A touched source redoes its scan only (window 0).
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let mut c = scan(1);
+    c.xyz.truncate(2500);
+    c.intensity.truncate(2500);
+    c.labels.as_mut().unwrap().truncate(2500);
+    kitti::write_scan(&seq.scan_path("000001"), &c).unwrap();
+    kitti::write_label_file(&seq.label_path("000001"), c.labels.as_ref().unwrap()).unwrap();
+    let mut reports = std::sync::Mutex::new(Vec::new());
+    let units = cache::discover(Dataset::SemanticKitti, &root, None, &other).unwrap();
+    let s =
+        cache::run(&units, Dataset::SemanticKitti, &other, &out, &|r| reports.lock().unwrap().push(r.clone())).unwrap();
+    assert_eq!((s.done, s.skipped), (1, 2));
+    let done: Vec<String> = reports
+        .get_mut()
+        .unwrap()
+        .iter()
+        .filter(|r| matches!(r.outcome, Outcome::Done { .. }))
+        .map(|r| r.id.clone())
+        .collect();
+    assert_eq!(done, ["00/000001"]);
+    // With a window, a scan's entry depends on its neighbours too: touching scan 2 redoes 1 and 2.
+    let mut win = other.clone();
+    win.accumulate.window = 1;
+    assert_eq!(run(&root, &out, &win).done, 3);
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    kitti::write_scan(&seq.scan_path("000002"), &scan(9)).unwrap();
+    let s = run(&root, &out, &win);
+    assert_eq!((s.done, s.skipped), (2, 1));
+}
+
+#[test]
+fn a_killed_run_resumes_and_a_corrupt_source_is_reported() {
+    let cfg = single();
+    let (_dir, root, out, seq, s) = fresh(&cfg);
+    assert_eq!(s.done, 3);
+    // A killed run: a temporary file left behind, an entry missing, the manifest never written.
+    let tmp = out.join("00/000001.safetensors.4242.tmp");
+    std::fs::write(&tmp, b"half").unwrap();
+    std::fs::remove_file(out.join("00/000002.safetensors")).unwrap();
+    std::fs::remove_file(out.join(cache::MANIFEST)).unwrap();
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.skipped), (1, 2), "entries 0 and 1 adopted from their own metadata, 2 redone");
+    assert!(!tmp.exists(), "leftover temporary removed");
+    assert_eq!(Manifest::read(&out).unwrap().entries.len(), 3);
+    // A corrupt source: reported with its file, the others untouched, its entry dropped.
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let bin = seq.scan_path("000002");
+    let bytes = std::fs::read(&bin).unwrap();
+    std::fs::write(&bin, &bytes[..bytes.len() - 6]).unwrap();
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.skipped, s.failed.len()), (0, 2, 1));
+    assert_eq!(s.failed[0].0, "00/000002");
+    assert!(s.failed[0].1.contains("000002.bin"), "{}", s.failed[0].1);
+    assert!(!Manifest::read(&out).unwrap().entries.contains_key("00/000002"));
+}
+
+#[test]
+fn an_entry_reads_back_with_consistent_shapes_and_sparse_labels() {
+    let mut cfg = single();
+    cfg.sparse.export = true;
+    let (_dir, _root, out, _seq, s) = fresh(&cfg);
+    assert_eq!(s.done, 3);
+    let entry = Entry::read(&out.join("00/000000.safetensors")).unwrap();
+    let e = &entry.scan;
+    let (m, k) = (e.len(), e.k);
+    assert!(m > 100);
+    assert_eq!((k, entry.gammas.len(), e.name.as_str()), (16, 4, "00/000000"));
+    assert_eq!((e.nbr_idx.len(), e.dist2.len(), e.pim.len()), (m * k, m * k, m * k * 4));
+    assert_eq!(e.point_voxel.len(), 3000);
+    assert!(e.point_voxel.iter().all(|&v| (v as usize) < m), "every point of this scan lies within the crop");
+    assert_eq!(e.counts.iter().sum::<u32>(), 3000);
+    // semantic-kitti-6 by default: road -> ground (0), building -> structure (1), pole -> object (5).
+    assert!(e.labels.iter().all(|&l| [0, 1, 5].contains(&l)));
+    let targets = e.targets.iter().filter(|&&t| t != gidseg_io::schema::IGNORE).count();
+    assert!(targets > 0 && targets < m, "5 % of the points annotate some voxels: {targets} of {m}");
+    // The exported annotation: 5 % of each class (within a point), 0 elsewhere.
+    let sparse = kitti::read_label_file(&out.join("sparse/sequences/00/labels/000000.label")).unwrap();
+    for class in [40u32, 50, 80] {
+        let kept = sparse.iter().filter(|&&l| l == class).count();
+        assert!((kept as f64 - 50.0).abs() <= 1.0, "class {class}: {kept} of 1000");
+    }
+    assert_eq!(sparse.iter().filter(|&&l| l == 0).count(), 3000 - 150);
+    // A sample gathers rows.
+    let s = gidseg_geom::sample::sample_uniform(
+        m,
+        64,
+        &mut <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1),
+    );
+    let sample = entry.sample(&s);
+    assert_eq!((sample.points.len(), sample.pim.len(), sample.targets.len()), (64 * 4, 64 * 64, 64));
+}

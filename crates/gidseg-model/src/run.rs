@@ -1,0 +1,115 @@
+//! `RunConfig`: the one configuration file of a run (preprocessing, network, training, split),
+//! loaded from TOML with the paper's defaults, and stored in every checkpoint.
+
+use crate::config::ModelConfig;
+use crate::train::TrainConfig;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Which cache entries validate the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SplitConfig {
+    /// Entry names (`00/000004`, or a file stem) held out for validation.
+    pub val: Vec<String>,
+    /// Where `val` is empty: every `val_every`-th entry (in name order) validates; 0 = none.
+    pub val_every: usize,
+}
+
+impl Default for SplitConfig {
+    fn default() -> Self {
+        SplitConfig { val: Vec::new(), val_every: 5 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    pub preprocess: gidseg_geom::config::Config,
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+    pub split: SplitConfig,
+}
+
+impl RunConfig {
+    /// Reads a TOML file: missing keys take the paper's defaults, unknown keys are errors.
+    pub fn load(path: &Path) -> Result<RunConfig, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(origin: &Path, text: &str) -> Result<RunConfig, String> {
+        let mut cfg: RunConfig = toml::from_str(text).map_err(|e| format!("{}: {e}", origin.display()))?;
+        cfg.resolve();
+        cfg.validate().map_err(|e| format!("{}: {e}", origin.display()))?;
+        Ok(cfg)
+    }
+
+    /// Copies what the network takes from the preprocessing (J, K) into the model section.
+    pub fn resolve(&mut self) {
+        self.model.pim_j = self.preprocess.pim.kernels;
+        self.model.pim_k = self.preprocess.neighbors.k;
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        self.preprocess.validate(Path::new("config")).map_err(|e| e.to_string())?;
+        self.model.validate()?;
+        self.train.validate()
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a config always serialises")
+    }
+
+    pub fn to_json(&self) -> serde_json::Value {
+        serde_json::to_value(self).expect("a config always serialises")
+    }
+
+    /// The configuration a checkpoint was trained with.
+    pub fn from_json(v: &serde_json::Value) -> Result<RunConfig, String> {
+        let mut cfg: RunConfig = serde_json::from_value(v.clone()).map_err(|e| e.to_string())?;
+        cfg.resolve();
+        Ok(cfg)
+    }
+
+    pub fn gammas(&self) -> Vec<f64> {
+        self.preprocess.pim.gammas.iter().map(|&g| g as f64).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip_and_take_j_k_from_preprocessing() {
+        let mut cfg = RunConfig::default();
+        cfg.resolve();
+        assert_eq!((cfg.model.pim_j, cfg.model.pim_k), (4, 16));
+        let back = RunConfig::parse(Path::new("t.toml"), &cfg.to_toml()).unwrap();
+        assert_eq!(back, cfg);
+        assert_eq!(RunConfig::from_json(&cfg.to_json()).unwrap(), cfg);
+    }
+
+    #[test]
+    fn the_shipped_configs_load() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                RunConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 4, "configs/ should hold the four shipped configs");
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_errors() {
+        let e = RunConfig::parse(Path::new("x.toml"), "[model]\nedge_chanels = [64]\n").unwrap_err();
+        assert!(e.contains("x.toml") && e.contains("edge_chanels"), "{e}");
+        let e = RunConfig::parse(Path::new("x.toml"), "[train]\nepochs = 0\n").unwrap_err();
+        assert!(e.contains("epochs"), "{e}");
+    }
+}

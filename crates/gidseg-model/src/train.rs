@@ -1,0 +1,436 @@
+//! The training loop: seeded sampling and augmentation, the two optimisers, per-epoch validation
+//! at voxel level, JSONL logs, and checkpoints (`last` for resuming, `best` by validation mIoU).
+//!
+//! Randomness is a pure function of the seed and the position: the epoch's sample order comes from
+//! (seed, epoch) and each step's augmentation and dropout from (seed, step), so a run resumed from a
+//! checkpoint continues the very same loss curve.
+
+use crate::checkpoint::{self, CheckpointInfo};
+use crate::config::ModelConfig;
+use crate::dataset::{Augment, ScanData, gather_sample, to_input};
+use crate::network::GidSegNet;
+use crate::optim::AdamConfig;
+use crate::params::Params;
+use crate::step::{StepLosses, Trainer};
+use candle_core::{DType, Device, Tensor};
+use gidseg_eval::{ConfusionMatrix, Metrics};
+use gidseg_geom::sample::{sample_uniform, tile_cover};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Where the paper is silent, the choice and its reason sit beside each key.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub epochs: usize,
+    /// Samples of N_v points a batch (the paper trains on two GPUs; 2 fits a CPU step well).
+    pub batch_size: usize,
+    /// Random samples drawn from each training scan in an epoch.
+    pub samples_per_scan: usize,
+    /// AdamW (decoupled weight decay): robust without normalisation layers.
+    pub lr: f64,
+    /// Cosine decay from `lr` to `lr * lr_min_ratio` over all steps.
+    pub lr_min_ratio: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    /// Weight of L_adv in the network's loss. The paper gives none; at 0.1 it slowed fitting one real
+    /// scan (81 % vs 91 % voxel accuracy in the same steps), 0.01 keeps L_seg in charge.
+    pub lambda_adv: f64,
+    /// Weight rare classes by (median count / count)^power of their annotations (0 turns it off).
+    pub class_weight_power: f64,
+    pub augment: Augment,
+    /// Seed of sampling, augmentation, dropout and initialisation.
+    pub seed: u64,
+    /// Validate every this many epochs (and after the last).
+    pub validate_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            epochs: 40,
+            batch_size: 2,
+            samples_per_scan: 4,
+            lr: 2e-3,
+            lr_min_ratio: 0.02,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            lambda_adv: 0.01,
+            class_weight_power: 0.5,
+            augment: Augment::default(),
+            seed: 0,
+            validate_every: 1,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.epochs == 0 || self.batch_size == 0 || self.samples_per_scan == 0 || self.validate_every == 0 {
+            return Err("train.epochs, batch_size, samples_per_scan and validate_every must be at least 1".into());
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err("train.lr must be a positive number".into());
+        }
+        Ok(())
+    }
+
+    fn adam(&self) -> AdamConfig {
+        AdamConfig { lr: self.lr, beta1: self.beta1, beta2: self.beta2, eps: 1e-8, weight_decay: self.weight_decay }
+    }
+
+    fn lr_at(&self, step: u64, total: u64) -> f64 {
+        let t = (step as f64 / total.max(1) as f64).min(1.0);
+        let lo = self.lr * self.lr_min_ratio;
+        lo + 0.5 * (self.lr - lo) * (1.0 + (std::f64::consts::PI * t).cos())
+    }
+}
+
+/// A seeded stream for one purpose at one position (epoch or step).
+fn stream(seed: u64, purpose: u64, position: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    rng.set_stream(position);
+    rng
+}
+const SHUFFLE: u64 = 1;
+const STEP: u64 = 2;
+const VALIDATE: u64 = 3;
+
+/// Everything `train` needs besides the data.
+pub struct TrainSetup<'a> {
+    pub model: &'a ModelConfig,
+    pub train: &'a TrainConfig,
+    /// The run's whole configuration as JSON, stored in every checkpoint.
+    pub run_config: serde_json::Value,
+    pub class_names: Vec<String>,
+    pub gammas: Vec<f64>,
+    pub n_v: usize,
+    pub out: PathBuf,
+    pub resume: bool,
+    pub device: Device,
+}
+
+/// What the loop reports as it goes (for a progress bar).
+pub enum Progress<'a> {
+    Start { total_steps: u64, done_steps: u64 },
+    Step { step: u64, losses: &'a StepLosses, epoch: usize },
+    Epoch { epoch: usize, metrics: Option<&'a Metrics>, mean_loss: f64 },
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    pub epochs: usize,
+    pub steps: u64,
+    pub best_miou: Option<f64>,
+    pub last_metrics: Option<Metrics>,
+    pub interrupted: bool,
+    pub seconds: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    #[error(transparent)]
+    Io(#[from] gidseg_io::Error),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// Builds the network and its parameters as a run's configuration says.
+pub fn build_network(
+    model: &ModelConfig,
+    classes: usize,
+    gammas: &[f64],
+    seed: u64,
+    device: &Device,
+) -> candle_core::Result<(GidSegNet, Params)> {
+    let mut params = Params::new(seed, device, DType::F32);
+    let net = GidSegNet::new(model, classes, gammas, &mut params)?;
+    Ok((net, params))
+}
+
+/// Predicts every voxel of a scan: a tiling of samples that covers each voxel at least once, each
+/// voxel taking the class of its highest summed softmax over the samples that hold it.
+pub fn predict_voxels(
+    net: &GidSegNet,
+    scan: &ScanData,
+    n_v: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> candle_core::Result<Vec<u16>> {
+    let classes = net.classes;
+    let mut votes = vec![0f32; scan.len() * classes];
+    for tile in tile_cover(scan.len(), n_v, rng) {
+        let rows = gather_sample(scan, &tile.voxel, &net.config, None);
+        let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
+        let prob = candle_nn::ops::softmax(&net.forward(&input, None)?.logits, 1)?.to_vec2::<f32>()?;
+        for (p, &v) in prob.iter().zip(&tile.voxel) {
+            for (acc, x) in votes[v as usize * classes..(v as usize + 1) * classes].iter_mut().zip(p) {
+                *acc += x;
+            }
+        }
+    }
+    Ok(votes
+        .chunks_exact(classes)
+        .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
+        .collect())
+}
+
+/// Voxel-level validation over `scans`.
+pub fn validate(
+    net: &GidSegNet,
+    scans: &[ScanData],
+    n_v: usize,
+    seed: u64,
+    names: &[&str],
+    device: &Device,
+) -> candle_core::Result<Metrics> {
+    let mut cm = ConfusionMatrix::new(net.classes);
+    for (i, scan) in scans.iter().enumerate() {
+        let pred = predict_voxels(net, scan, n_v, &mut stream(seed, VALIDATE, i as u64), device)?;
+        cm.add_all(&scan.labels, &pred);
+    }
+    Ok(cm.metrics(names))
+}
+
+fn class_weights(scans: &[ScanData], classes: usize, power: f64) -> Option<Vec<f32>> {
+    if power <= 0.0 {
+        return None;
+    }
+    let mut counts = vec![0u64; classes];
+    for s in scans {
+        for &t in &s.targets {
+            if (t as usize) < classes {
+                counts[t as usize] += 1;
+            }
+        }
+    }
+    Some(crate::loss::inverse_frequency_weights(&counts, power))
+}
+
+fn append_log(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+    let mut f =
+        std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| gidseg_io::Error::io(path, e))?;
+    writeln!(f, "{value}").map_err(|e| gidseg_io::Error::io(path, e))?;
+    Ok(())
+}
+
+/// Drops log lines past `step` (written after the checkpoint a resumed run starts from).
+fn truncate_log(path: &Path, step: u64) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s <= step)
+        })
+        .collect();
+    gidseg_io::write_atomic(path, |w| kept.iter().try_for_each(|l| writeln!(w, "{l}")))?;
+    Ok(())
+}
+
+/// Trains on `train_scans`, validating on `val_scans`, writing into `setup.out`.
+pub fn train(
+    setup: &TrainSetup,
+    train_scans: &[ScanData],
+    val_scans: &[ScanData],
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<TrainSummary, TrainError> {
+    let (mcfg, tcfg) = (setup.model, setup.train);
+    tcfg.validate().map_err(TrainError::Config)?;
+    if train_scans.iter().all(|s| s.annotated() == 0) {
+        return Err(TrainError::Config("no annotated voxel in the training scans".into()));
+    }
+    let started = Instant::now();
+    let classes = setup.class_names.len();
+    let names: Vec<&str> = setup.class_names.iter().map(|s| s.as_str()).collect();
+    let (net, params) = build_network(mcfg, classes, &setup.gammas, tcfg.seed, &setup.device)?;
+    let mut trainer = Trainer::new(net, params, tcfg.adam(), tcfg.lambda_adv)?;
+    let weights = class_weights(train_scans, classes, tcfg.class_weight_power);
+    std::fs::create_dir_all(&setup.out).map_err(|e| gidseg_io::Error::io(&setup.out, e))?;
+    let last_path = setup.out.join("last.safetensors");
+    let best_path = setup.out.join("best.safetensors");
+    let log_path = setup.out.join("log.jsonl");
+
+    let steps_per_epoch = (train_scans.len() * tcfg.samples_per_scan).div_ceil(tcfg.batch_size);
+    let total_steps = (steps_per_epoch * tcfg.epochs) as u64;
+    let (mut epoch, mut step, mut skip_in_epoch, mut best_miou) = (0usize, 0u64, 0usize, None::<f64>);
+    let mut last_metrics: Option<Metrics> = None;
+    if setup.resume && last_path.exists() {
+        let (tensors, info) = checkpoint::load(&last_path, &setup.device)?;
+        if info.config != setup.run_config {
+            return Err(TrainError::Config(format!(
+                "{}: the run's configuration differs from the checkpoint's; start a new run folder",
+                last_path.display()
+            )));
+        }
+        trainer
+            .params
+            .assign(&model_weights(&tensors))
+            .map_err(|m| TrainError::Config(format!("{}: {m}", last_path.display())))?;
+        let (g_steps, d_steps) = info.optimizer_steps.unwrap_or((0, 0));
+        trainer.opt_net.load_state(&tensors, "adam_net.", g_steps).map_err(TrainError::Config)?;
+        if let Some(opt) = trainer.opt_disc.as_mut() {
+            opt.load_state(&tensors, "adam_disc.", d_steps).map_err(TrainError::Config)?;
+        }
+        (epoch, step, skip_in_epoch, best_miou) = (info.epoch, info.step, info.step_in_epoch, info.best_miou);
+        last_metrics = info.metrics.and_then(|m| serde_json::from_value(m).ok());
+        truncate_log(&log_path, step)?;
+    } else if last_path.exists() && !setup.resume {
+        return Err(TrainError::Config(format!(
+            "{} already holds a run; pass --resume to continue it or choose another --out",
+            setup.out.display()
+        )));
+    }
+
+    let save = |trainer: &Trainer, path: &Path, with_state: bool, info: CheckpointInfo| -> Result<(), TrainError> {
+        let mut tensors = trainer.params.tensors();
+        if with_state {
+            tensors.extend(trainer.opt_net.state_tensors("adam_net."));
+            if let Some(opt) = &trainer.opt_disc {
+                tensors.extend(opt.state_tensors("adam_disc."));
+            }
+        }
+        checkpoint::save(path, &tensors, &info)?;
+        Ok(())
+    };
+    let info = |epoch: usize,
+                step: u64,
+                step_in_epoch: usize,
+                metrics: Option<&Metrics>,
+                best: Option<f64>,
+                trainer: &Trainer| CheckpointInfo {
+        format: checkpoint::FORMAT.into(),
+        config: setup.run_config.clone(),
+        class_names: setup.class_names.clone(),
+        gammas: setup.gammas.clone(),
+        epoch,
+        step,
+        step_in_epoch,
+        metrics: metrics.and_then(|m| serde_json::to_value(m).ok()),
+        best_miou: best,
+        optimizer_steps: Some((trainer.opt_net.step, trainer.opt_disc.as_ref().map_or(0, |o| o.step))),
+    };
+
+    progress(Progress::Start { total_steps, done_steps: step });
+    let mut interrupted = false;
+    'epochs: while epoch < tcfg.epochs {
+        // The epoch's sample plan: every scan `samples_per_scan` times, shuffled.
+        let mut plan: Vec<usize> =
+            (0..train_scans.len()).flat_map(|s| std::iter::repeat_n(s, tcfg.samples_per_scan)).collect();
+        plan.shuffle(&mut stream(tcfg.seed, SHUFFLE, epoch as u64));
+        let mut loss_sum = 0.0;
+        let mut loss_n = 0usize;
+        for (b, chunk) in plan.chunks(tcfg.batch_size).enumerate() {
+            if b < skip_in_epoch {
+                continue;
+            }
+            if stop.load(Ordering::SeqCst) {
+                save(&trainer, &last_path, true, info(epoch, step, b, last_metrics.as_ref(), best_miou, &trainer))?;
+                interrupted = true;
+                break 'epochs;
+            }
+            let t0 = Instant::now();
+            let mut rng = stream(tcfg.seed, STEP, step);
+            let samples: Vec<_> = chunk
+                .iter()
+                .map(|&s| {
+                    let scan = &train_scans[s];
+                    let idx = sample_uniform(scan.len(), setup.n_v, &mut rng).voxel;
+                    gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)))
+                })
+                .collect();
+            let targets: Vec<u16> = samples.iter().flat_map(|s| s.targets.iter().copied()).collect();
+            let input = to_input(&samples, train_scans[0].pim_dim(), train_scans[0].k, &setup.device)?;
+            let lr = tcfg.lr_at(step, total_steps);
+            let losses = trainer.step(&input, &targets, weights.as_deref(), lr, &mut rng)?;
+            step += 1;
+            if let Some(l) = losses {
+                loss_sum += l.total;
+                loss_n += 1;
+                append_log(
+                    &log_path,
+                    &serde_json::json!({"kind": "step", "epoch": epoch, "step": step, "lr": lr, "seg": l.seg,
+                        "adv": finite(l.adv), "dis": finite(l.dis), "total": l.total, "ms": t0.elapsed().as_secs_f64() * 1e3}),
+                )?;
+                progress(Progress::Step { step, losses: &l, epoch });
+            }
+        }
+        skip_in_epoch = 0;
+        epoch += 1;
+        let metrics = if (epoch % tcfg.validate_every == 0 || epoch == tcfg.epochs) && !val_scans.is_empty() {
+            Some(validate(&trainer.net, val_scans, setup.n_v, tcfg.seed, &names, &setup.device)?)
+        } else {
+            None
+        };
+        let mean_loss = if loss_n > 0 { loss_sum / loss_n as f64 } else { f64::NAN };
+        if let Some(m) = &metrics {
+            if best_miou.is_none_or(|b| m.miou > b) {
+                best_miou = Some(m.miou);
+                save(&trainer, &best_path, false, info(epoch, step, 0, Some(m), best_miou, &trainer))?;
+            }
+            last_metrics = Some(m.clone());
+        }
+        append_log(
+            &log_path,
+            &serde_json::json!({"kind": "epoch", "epoch": epoch, "step": step, "train_loss": finite(mean_loss),
+                "val": metrics.as_ref().map(|m| serde_json::json!({"oa": m.oa, "macc": m.macc, "miou": m.miou,
+                    "per_class": m.per_class.iter().map(|c| (c.name.clone(), c.iou)).collect::<BTreeMap<_, _>>()}))}),
+        )?;
+        save(
+            &trainer,
+            &last_path,
+            true,
+            info(epoch, step, 0, metrics.as_ref().or(last_metrics.as_ref()), best_miou, &trainer),
+        )?;
+        progress(Progress::Epoch { epoch, metrics: metrics.as_ref(), mean_loss });
+    }
+    if !best_path.exists() && !interrupted {
+        // No validation split: the last weights are the best we know.
+        save(&trainer, &best_path, false, info(epoch, step, 0, last_metrics.as_ref(), best_miou, &trainer))?;
+    }
+    Ok(TrainSummary {
+        epochs: epoch,
+        steps: step,
+        best_miou,
+        last_metrics,
+        interrupted,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn finite(v: f64) -> serde_json::Value {
+    if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null }
+}
+
+/// The model's own tensors of a checkpoint, without the optimiser moments (`adam_*`).
+fn model_weights(tensors: &BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
+    tensors.iter().filter(|(k, _)| !k.starts_with("adam_")).map(|(k, v)| (k.clone(), v.clone())).collect()
+}
+
+/// Loads a checkpoint's network for prediction: its parameters, configuration and class names.
+pub fn load_network(
+    path: &Path,
+    model: &ModelConfig,
+    device: &Device,
+) -> Result<(GidSegNet, Params, CheckpointInfo), TrainError> {
+    let (tensors, info) = checkpoint::load(path, device)?;
+    let (net, params) = build_network(model, info.class_names.len(), &info.gammas, 0, device)?;
+    params.assign(&model_weights(&tensors)).map_err(|m| TrainError::Config(format!("{}: {m}", path.display())))?;
+    Ok((net, params, info))
+}

@@ -1,0 +1,106 @@
+//! `gidseg preprocess`: a dataset's scans (or sub-maps) into the network's cache, incrementally.
+
+use anyhow::{Context, Result, bail};
+use gidseg_geom::cache::{self, Dataset, Outcome};
+use gidseg_geom::config::Config;
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum DatasetArg {
+    /// ROOT/sequences/NN/{velodyne,labels,poses.txt,calib.txt}
+    SemanticKitti,
+    /// ROOT/*.txt with *.labels beside them
+    Semantic3d,
+    /// ROOT/*.las, *.laz
+    Las,
+    /// ROOT/*.ply
+    Ply,
+}
+
+impl From<DatasetArg> for Dataset {
+    fn from(d: DatasetArg) -> Dataset {
+        match d {
+            DatasetArg::SemanticKitti => Dataset::SemanticKitti,
+            DatasetArg::Semantic3d => Dataset::Semantic3d,
+            DatasetArg::Las => Dataset::Las,
+            DatasetArg::Ply => Dataset::Ply,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+pub struct PreprocessArgs {
+    /// The dataset's layout.
+    #[arg(long, value_enum)]
+    pub dataset: DatasetArg,
+    /// The dataset's folder.
+    #[arg(long)]
+    pub root: PathBuf,
+    /// SemanticKITTI sequences to process, comma-separated (default: every sequence under ROOT).
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Option<Vec<String>>,
+    /// Preprocessing config (TOML); without it, the paper's defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The cache folder (made if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Scans processed at once (default: every core).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+}
+
+pub fn run(args: PreprocessArgs) -> Result<()> {
+    let cfg = match &args.config {
+        Some(p) => Config::load(p)?,
+        None => Config::default(),
+    };
+    let dataset: Dataset = args.dataset.into();
+    let units = cache::discover(dataset, &args.root, args.sequences.as_deref(), &cfg)?;
+    if units.is_empty() {
+        bail!("{}: no {} data found", args.root.display(), dataset.name());
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.jobs.unwrap_or(0))
+        .build()
+        .context("cannot start the worker threads")?;
+    let bar = indicatif::ProgressBar::new(units.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} scans, {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let summary = pool.install(|| {
+        cache::run(&units, dataset, &cfg, &args.out, &|r| {
+            if let Outcome::Failed(msg) = &r.outcome {
+                bar.suspend(|| eprintln!("failed: {}: {msg}", r.id));
+            }
+            bar.set_message(r.id.clone());
+            bar.inc(1);
+        })
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "{} {}: {} done, {} skipped (already current), {} failed; {} points -> {} voxels in {} cache entries; {:.1} s",
+        summary.units,
+        if dataset == Dataset::SemanticKitti { "scans" } else { "files" },
+        summary.done,
+        summary.skipped,
+        summary.failed.len(),
+        summary.points,
+        summary.voxels,
+        summary.entries,
+        summary.seconds
+    );
+    if summary.skipped == summary.units {
+        println!("every entry in {} is current: nothing to do", args.out.display());
+    }
+    for (id, msg) in &summary.failed {
+        println!("failed: {id}: {msg}");
+    }
+    if !summary.failed.is_empty() {
+        bail!("{} of {} units failed (see above); the cache holds the rest", summary.failed.len(), summary.units);
+    }
+    Ok(())
+}
