@@ -118,7 +118,7 @@ fn resumed_run_continues_the_same_loss_curve_and_checkpoints_reload() {
         assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "resumed curve {curve:?} vs {reference:?}");
     }
     // A changed configuration does not resume silently.
-    let other = TrainConfig { lr: 1e-2, ..tcfg.clone() };
+    let other = TrainConfig { lr: tcfg.lr * 0.5, ..tcfg.clone() };
     assert!(train(&setup(&model, &other, &split, true), &scans, &val, &stop, &mut |_| {}).is_err());
 
     // best.safetensors reloads to identical predictions.

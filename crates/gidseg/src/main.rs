@@ -24,6 +24,8 @@ enum Command {
     Info(cmd::info::InfoArgs),
     /// Write a synthetic labelled LiDAR sequence in the SemanticKITTI layout.
     Simulate(cmd::simulate::SimulateArgs),
+    /// Train GIDSeg on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
+    Train(cmd::train::TrainArgs),
     /// Preprocess a dataset into the network's cache (voxels, neighbours, PIM features, sparse labels).
     Preprocess(cmd::preprocess::PreprocessArgs),
     /// Benchmarks: preprocessing of one scan (and, later, training and inference).
@@ -38,6 +40,7 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Info(args) => cmd::info::run(args),
         Command::Simulate(args) => cmd::simulate::run(args),
+        Command::Train(args) => cmd::train::run(args),
         Command::Preprocess(args) => cmd::preprocess::run(args),
         Command::Bench(args) => cmd::bench::run(args),
     };

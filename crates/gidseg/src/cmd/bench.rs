@@ -17,6 +17,63 @@ pub struct BenchArgs {
 pub enum BenchCommand {
     /// Time the preprocessing of one scan step by step (window 0, as the reference does).
     Preprocess(PreprocessBenchArgs),
+    /// Time one GIDSeg training step (forward, backward, both optimisers) on a real scan.
+    TrainStep(NetBenchArgs),
+    /// Time GIDSeg's forward inference on a real scan.
+    Infer(NetBenchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct NetBenchArgs {
+    /// The scan, preprocessed on the fly with the config's settings (window 0).
+    #[arg(long, default_value = "../shared/data/semantickitti/sequences/00/velodyne/000000.bin")]
+    pub scan: PathBuf,
+    /// Samples of N_v points a step.
+    #[arg(long, default_value_t = 1)]
+    pub batch: usize,
+    /// Threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Timed runs after one warm-up.
+    #[arg(long, default_value_t = 10)]
+    pub runs: usize,
+    /// Run config (TOML); default: the paper's network.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print one JSON object (`median_ms`, `peak_rss_mb`, ...).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Times the network on `args.scan`: a training step or a forward pass.
+fn network(args: NetBenchArgs, train: bool) -> Result<()> {
+    use gidseg_geom::prepare::{LocalMap, prepare, sparse_annotation};
+    use gidseg_io::schema::IGNORE;
+    let mut cfg = match &args.config {
+        Some(p) => gidseg_model::run::RunConfig::load(p).map_err(anyhow::Error::msg)?,
+        None => gidseg_model::run::RunConfig::default(),
+    };
+    cfg.preprocess.accumulate.window = 0;
+    cfg.resolve();
+    let mut cloud = gidseg_io::read_cloud(&args.scan)?;
+    cloud.drop_non_finite();
+    // Timing does not depend on the labels: six synthetic classes by height, 5 % annotated.
+    let classes: Vec<u16> = cloud.xyz.iter().map(|p| ((p[2] + 2.0).max(0.0) as u16).min(5)).collect();
+    let sparse = sparse_annotation(&classes, &cfg.preprocess, "bench");
+    let map = LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&sparse), center_points: cloud.len() };
+    let scan = prepare(&map, &cfg.preprocess, &args.scan.display().to_string())?;
+    debug_assert!(scan.targets.iter().any(|&t| t != IGNORE));
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let r = pool.install(|| gidseg_model::bench::bench_network(&scan, &cfg, 6, args.batch, args.runs, train))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{} at N_v = {}, batch {}, {} threads: median {:.1} ms (min {:.1}) over {} runs, peak RSS {:.0} MiB",
+            r.what, r.n_v, r.batch, r.threads, r.median_ms, r.min_ms, r.runs, r.peak_rss_mb
+        );
+    }
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -48,6 +105,8 @@ pub struct PreprocessBenchArgs {
 pub fn run(args: BenchArgs) -> Result<()> {
     match args.command {
         BenchCommand::Preprocess(a) => preprocess(a),
+        BenchCommand::TrainStep(a) => network(a, true),
+        BenchCommand::Infer(a) => network(a, false),
     }
 }
 

@@ -4,3 +4,4 @@ pub mod bench;
 pub mod info;
 pub mod preprocess;
 pub mod simulate;
+pub mod train;

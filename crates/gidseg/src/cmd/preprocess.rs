@@ -39,7 +39,8 @@ pub struct PreprocessArgs {
     /// SemanticKITTI sequences to process, comma-separated (default: every sequence under ROOT).
     #[arg(long, value_delimiter = ',')]
     pub sequences: Option<Vec<String>>,
-    /// Preprocessing config (TOML); without it, the paper's defaults.
+    /// Config (TOML): a run config (its `[preprocess]` section, as in configs/) or a bare
+    /// preprocessing config; without it, the paper's defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// The cache folder (made if missing).
@@ -50,9 +51,21 @@ pub struct PreprocessArgs {
     pub jobs: Option<usize>,
 }
 
+/// The preprocessing settings of a config file: a run config's `[preprocess]` section, or the
+/// whole file where it is a bare preprocessing config.
+pub fn load_preprocess_config(path: &std::path::Path) -> Result<Config> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let is_run_config = text.parse::<toml::Table>().map(|t| t.contains_key("preprocess")).unwrap_or(false);
+    if is_run_config {
+        Ok(gidseg_model::run::RunConfig::parse(path, &text).map_err(anyhow::Error::msg)?.preprocess)
+    } else {
+        Ok(Config::parse(path, &text)?)
+    }
+}
+
 pub fn run(args: PreprocessArgs) -> Result<()> {
     let cfg = match &args.config {
-        Some(p) => Config::load(p)?,
+        Some(p) => load_preprocess_config(p)?,
         None => Config::default(),
     };
     let dataset: Dataset = args.dataset.into();

@@ -1,0 +1,148 @@
+//! `gidseg train`: train GIDSeg on a preprocessed cache, with validation, checkpoints and resume.
+
+use anyhow::{Context, Result, bail};
+use gidseg_geom::cache::{Entry, Manifest};
+use gidseg_io::LabelSchema;
+use gidseg_model::run::RunConfig;
+use gidseg_model::train::{Progress, TrainSetup, train};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// Run config (TOML; see configs/). Without it, the paper's defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The cache written by `gidseg preprocess` with the same config.
+    #[arg(long)]
+    pub cache: PathBuf,
+    /// The run folder: config.toml, log.jsonl, last.safetensors, best.safetensors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Worker threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// The cache's entries by name, split into training and validation as the config says.
+pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entry>, LabelSchema)> {
+    let manifest = Manifest::read(cache)
+        .with_context(|| format!("{}: no readable manifest.json (run gidseg preprocess first)", cache.display()))?;
+    if manifest.config_hash != cfg.preprocess.hash() {
+        bail!(
+            "{}: the cache was made with other preprocessing settings than this config's [preprocess]; \
+             run `gidseg preprocess --config` with the same config into a new cache",
+            cache.display()
+        );
+    }
+    let mut entries = Vec::new();
+    for (name, record) in &manifest.entries {
+        for file in &record.files {
+            let path = cache.join(file);
+            entries.push(Entry::read(&path).with_context(|| format!("cache entry {name}"))?);
+        }
+    }
+    if entries.is_empty() {
+        bail!("{}: the cache holds no entries", cache.display());
+    }
+    let schema_name = entries[0].metadata.get("schema").cloned().unwrap_or_else(|| "semantic-kitti-6".into());
+    let schema = LabelSchema::load(&schema_name)?;
+    let (mut train_set, mut val_set) = (Vec::new(), Vec::new());
+    let split = &cfg.split;
+    for (i, e) in entries.into_iter().enumerate() {
+        let unit = e.scan.name.split('#').next().unwrap_or(&e.scan.name).to_string();
+        let is_val = if split.val.is_empty() {
+            split.val_every > 0 && i % split.val_every == split.val_every - 1
+        } else {
+            split.val.iter().any(|v| *v == unit || *v == e.scan.name)
+        };
+        if is_val { val_set.push(e) } else { train_set.push(e) }
+    }
+    if train_set.is_empty() {
+        bail!("{}: every entry is in the validation split; nothing to train on", cache.display());
+    }
+    Ok((train_set, val_set, schema))
+}
+
+pub fn run(args: TrainArgs) -> Result<()> {
+    let cfg = match &args.config {
+        Some(p) => RunConfig::load(p).map_err(anyhow::Error::msg)?,
+        None => {
+            let mut c = RunConfig::default();
+            c.resolve();
+            c
+        }
+    };
+    if let Some(t) = args.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global().ok();
+    }
+    let (train_set, val_set, schema) = load_cache(&args.cache, &cfg)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let config_path = args.out.join("config.toml");
+    gidseg_io::write_atomic(&config_path, |w| std::io::Write::write_all(w, cfg.to_toml().as_bytes()))?;
+    eprintln!(
+        "training on {} entries ({} annotated voxels), validating on {}; classes: {}",
+        train_set.len(),
+        train_set.iter().map(|e| e.scan.annotated()).sum::<usize>(),
+        val_set.len(),
+        schema.class_names().join(", ")
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    let setup = TrainSetup {
+        model: &cfg.model,
+        train: &cfg.train,
+        run_config: cfg.to_json(),
+        class_names: schema.class_names().iter().map(|s| s.to_string()).collect(),
+        gammas: cfg.gammas(),
+        n_v: cfg.preprocess.sample.n_v,
+        out: args.out.clone(),
+        resume: args.resume,
+        device: candle_core::Device::Cpu,
+    };
+    let train_scans: Vec<_> = train_set.into_iter().map(|e| e.scan).collect();
+    let val_scans: Vec<_> = val_set.into_iter().map(|e| e.scan).collect();
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} steps, {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let summary = train(&setup, &train_scans, &val_scans, &stop, &mut |p| match p {
+        Progress::Start { total_steps, done_steps } => {
+            bar.set_length(total_steps);
+            bar.set_position(done_steps);
+        }
+        Progress::Step { step, losses, epoch } => {
+            bar.set_position(step);
+            bar.set_message(format!("epoch {} loss {:.3}", epoch + 1, losses.total));
+        }
+        Progress::Epoch { epoch, metrics, mean_loss } => {
+            let val = metrics
+                .map_or(String::new(), |m| format!(", val mIoU {:.1} % OA {:.1} %", 100.0 * m.miou, 100.0 * m.oa));
+            bar.println(format!("epoch {epoch}: loss {mean_loss:.4}{val}"));
+        }
+    });
+    bar.finish_and_clear();
+    let summary = summary?;
+    if summary.interrupted {
+        println!("interrupted after {} steps; checkpoint saved, continue with --resume", summary.steps);
+    } else {
+        let best = summary.best_miou.map_or("no validation".into(), |m| format!("best val mIoU {:.1} %", 100.0 * m));
+        println!(
+            "trained {} epochs ({} steps) in {:.0} s; {best}; checkpoints in {}",
+            summary.epochs,
+            summary.steps,
+            summary.seconds,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
