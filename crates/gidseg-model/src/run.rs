@@ -75,6 +75,21 @@ impl RunConfig {
     pub fn gammas(&self) -> Vec<f64> {
         self.preprocess.pim.gammas.iter().map(|&g| g as f64).collect()
     }
+
+    /// What the training loop needs from this configuration, for a run into `out` on the CPU.
+    pub fn train_setup(&self, class_names: &[&str], out: &Path, resume: bool) -> crate::train::TrainSetup<'_> {
+        crate::train::TrainSetup {
+            model: &self.model,
+            train: &self.train,
+            run_config: self.to_json(),
+            class_names: class_names.iter().map(|s| s.to_string()).collect(),
+            gammas: self.gammas(),
+            n_v: self.preprocess.sample.n_v,
+            out: out.to_path_buf(),
+            resume,
+            device: candle_core::Device::Cpu,
+        }
+    }
 }
 
 #[cfg(test)]

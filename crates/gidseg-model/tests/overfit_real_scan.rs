@@ -6,7 +6,7 @@ use candle_core::Device;
 use gidseg_geom::prepare::{LocalMap, prepare};
 use gidseg_io::LabelSchema;
 use gidseg_model::run::RunConfig;
-use gidseg_model::train::{TrainConfig, TrainSetup, load_network, predict_voxels, train};
+use gidseg_model::train::{TrainConfig, load_network, predict_voxels, train};
 use rand::SeedableRng;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -36,17 +36,7 @@ fn fits_one_real_scan() {
     let map = LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&classes), center_points: cloud.len() };
     let scan = prepare(&map, &cfg.preprocess, "00/000000").unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let setup = TrainSetup {
-        model: &cfg.model,
-        train: &cfg.train,
-        run_config: cfg.to_json(),
-        class_names: schema.class_names().iter().map(|s| s.to_string()).collect(),
-        gammas: cfg.gammas(),
-        n_v: cfg.preprocess.sample.n_v,
-        out: dir.path().to_path_buf(),
-        resume: false,
-        device: Device::Cpu,
-    };
+    let setup = cfg.train_setup(&schema.class_names(), dir.path(), false);
     let stop = AtomicBool::new(false);
     let summary = train(&setup, std::slice::from_ref(&scan), &[], &stop, &mut |_| {}).unwrap();
     let (net, _, _) = load_network(&dir.path().join("last.safetensors"), &cfg.model, &Device::Cpu).unwrap();

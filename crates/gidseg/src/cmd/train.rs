@@ -4,7 +4,7 @@ use anyhow::{Context, Result, bail};
 use gidseg_geom::cache::{Entry, Manifest};
 use gidseg_io::LabelSchema;
 use gidseg_model::run::RunConfig;
-use gidseg_model::train::{Progress, TrainSetup, train};
+use gidseg_model::train::{Progress, train};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -95,17 +95,7 @@ pub fn run(args: TrainArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
-    let setup = TrainSetup {
-        model: &cfg.model,
-        train: &cfg.train,
-        run_config: cfg.to_json(),
-        class_names: schema.class_names().iter().map(|s| s.to_string()).collect(),
-        gammas: cfg.gammas(),
-        n_v: cfg.preprocess.sample.n_v,
-        out: args.out.clone(),
-        resume: args.resume,
-        device: candle_core::Device::Cpu,
-    };
+    let setup = cfg.train_setup(&schema.class_names(), &args.out, args.resume);
     let train_scans: Vec<_> = train_set.into_iter().map(|e| e.scan).collect();
     let val_scans: Vec<_> = val_set.into_iter().map(|e| e.scan).collect();
     let bar = ProgressBar::new(0);
