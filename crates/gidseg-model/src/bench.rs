@@ -66,7 +66,7 @@ pub fn bench_network(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.train.seed);
     let samples: Vec<_> = (0..batch)
         .map(|_| {
-            let idx = sample_uniform(scan.len(), n_v, &mut rng).voxel;
+            let idx = crate::train::voxel_order(sample_uniform(scan.len(), n_v, &mut rng).voxel);
             gather_sample(scan, &idx, &cfg.model, None)
         })
         .collect();

@@ -30,6 +30,9 @@ pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u
                 let rows = rows_out.len() / m;
                 gram_rows(xb, n, c, r0, rows, gram);
                 for r in 0..rows {
+                    // Consecutive rows are usually near each other (callers keep samples in voxel
+                    // order), so the previous row's neighbours are a good first guess.
+                    top.seed_from_previous = r > 0;
                     select_top_m(top, &gram[r * n..(r + 1) * n], nb);
                     for (o, j) in rows_out[r * m..(r + 1) * m].iter_mut().zip(&top.j) {
                         *o = j + offset;
@@ -82,11 +85,20 @@ struct TopM {
     m: usize,
     d: Vec<f32>,
     j: Vec<u32>,
+    /// Start from the neighbours left by the previous row instead of the first m candidates.
+    seed_from_previous: bool,
+    seed: Vec<(f32, u32)>,
 }
 
 impl TopM {
     fn new(m: usize) -> Self {
-        TopM { m, d: Vec::with_capacity(m + 1), j: Vec::with_capacity(m + 1) }
+        TopM {
+            m,
+            d: Vec::with_capacity(m + 1),
+            j: Vec::with_capacity(m + 1),
+            seed_from_previous: false,
+            seed: Vec::with_capacity(m),
+        }
     }
 
     /// Selects over one Gram row (inlined into the AVX2 build of [`select_top_m`]): the distance to j is `|x_j|^2 - 2 <x_i, x_j>` (+ the constant
@@ -94,15 +106,26 @@ impl TopM {
     #[inline(always)]
     fn select(&mut self, gram_row: &[f32], norms: &[f32]) {
         let (m, n) = (self.m, gram_row.len());
+        let dist = |j: u32| norms[j as usize] - 2.0 * gram_row[j as usize];
+        let mut seed = std::mem::take(&mut self.seed);
+        seed.clear();
+        if self.seed_from_previous && self.j.len() == m {
+            seed.extend(self.j.iter().map(|&j| (dist(j), j)));
+        } else {
+            seed.extend((0..m as u32).map(|j| (dist(j), j)));
+        }
+        seed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         self.d.clear();
         self.j.clear();
-        let mut seed: Vec<(f32, u32)> = (0..m).map(|j| (norms[j] - 2.0 * gram_row[j], j as u32)).collect();
-        seed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        for (d, j) in seed {
+        for &(d, j) in &seed {
             self.d.push(d);
             self.j.push(j);
         }
-        let mut thr = self.d[m - 1];
+        self.seed = seed;
+        let last = m - 1;
+        let mut thr = self.d[last];
+        // With a seeded start every candidate is scanned (a seed may be re-met: `insert` skips it).
+        let m = if self.seed_from_previous { 0 } else { m };
         // Most candidates lose to the current m-th best: test a chunk's minimum first (fixed-size, so
         // it vectorises), and walk the chunk only when something in it can enter.
         const CHUNK: usize = 16;
@@ -115,11 +138,11 @@ impl TopM {
                 vals[t] = nn[t] - 2.0 * g[t];
             }
             let lowest = vals.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a });
-            if lowest < thr {
+            if lowest <= thr {
                 for (t, &v) in vals.iter().enumerate() {
-                    if v < thr {
+                    if v <= thr {
                         self.insert(v, (j0 + t) as u32);
-                        thr = self.d[m - 1];
+                        thr = self.d[last];
                     }
                 }
             }
@@ -127,17 +150,23 @@ impl TopM {
         }
         for j in j0..n {
             let v = norms[j] - 2.0 * gram_row[j];
-            if v < thr {
+            if v <= thr {
                 self.insert(v, j as u32);
-                thr = self.d[m - 1];
+                thr = self.d[last];
             }
         }
     }
 
-    /// Inserts after every equal distance (so lower indices win ties) and drops the largest.
+    /// Inserts in (distance, index) order, so lower indices win ties, and drops the largest; a
+    /// candidate not below the current last, or an index already held (a seed met again), is skipped.
     fn insert(&mut self, d: f32, j: u32) {
-        let mut pos = self.m - 1;
-        while pos > 0 && self.d[pos - 1] > d {
+        let last = self.m - 1;
+        let below_last = d < self.d[last] || (d == self.d[last] && j < self.j[last]);
+        if !below_last || self.j.contains(&j) {
+            return;
+        }
+        let mut pos = last;
+        while pos > 0 && (self.d[pos - 1] > d || (self.d[pos - 1] == d && self.j[pos - 1] > j)) {
             pos -= 1;
         }
         self.d.insert(pos, d);

@@ -162,6 +162,13 @@ pub fn build_network(
     Ok((net, params))
 }
 
+/// A sample's voxels in voxel-grid order: neighbours in space become neighbours in the rows, which
+/// the kNN-graph kernel exploits (the network itself does not depend on the order of its points).
+pub fn voxel_order(mut voxel: Vec<u32>) -> Vec<u32> {
+    voxel.sort_unstable();
+    voxel
+}
+
 /// Predicts every voxel of a scan: a tiling of samples that covers each voxel at least once, each
 /// voxel taking the class of its highest summed softmax over the samples that hold it.
 pub fn predict_voxels(
@@ -174,10 +181,11 @@ pub fn predict_voxels(
     let classes = net.classes;
     let mut votes = vec![0f32; scan.len() * classes];
     for tile in tile_cover(scan.len(), n_v, rng) {
-        let rows = gather_sample(scan, &tile.voxel, &net.config, None);
+        let voxel = voxel_order(tile.voxel);
+        let rows = gather_sample(scan, &voxel, &net.config, None);
         let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
         let prob = candle_nn::ops::softmax(&net.forward(&input, None)?.logits, 1)?.to_vec2::<f32>()?;
-        for (p, &v) in prob.iter().zip(&tile.voxel) {
+        for (p, &v) in prob.iter().zip(&voxel) {
             for (acc, x) in votes[v as usize * classes..(v as usize + 1) * classes].iter_mut().zip(p) {
                 *acc += x;
             }
@@ -352,7 +360,7 @@ pub fn train(
                 .iter()
                 .map(|&s| {
                     let scan = &train_scans[s];
-                    let idx = sample_uniform(scan.len(), setup.n_v, &mut rng).voxel;
+                    let idx = voxel_order(sample_uniform(scan.len(), setup.n_v, &mut rng).voxel);
                     gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)))
                 })
                 .collect();
