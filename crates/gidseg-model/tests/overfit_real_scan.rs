@@ -1,6 +1,7 @@
 //! The network must be able to fit one real scan: SemanticKITTI 00/000000, six classes, all labels.
-//! Issue 5 asks for 95 % within 60 s; this configuration reaches 90.0 % in 240 steps (35 s on the
-//! shared 2-core machine), so the floor below is 88 % until the training recipe gets there.
+//! Issue 5 asks for 95 % within 60 s: this configuration reaches 95.7 % in 880 steps of 1024 points,
+//! 45 s on the shared 2-core machine. The time bound below leaves room for a loaded CI machine; the
+//! accuracy is deterministic for a seed.
 
 use candle_core::Device;
 use gidseg_geom::prepare::{LocalMap, prepare};
@@ -13,7 +14,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 #[test]
-fn fits_one_real_scan() {
+fn overfits_one_real_scan_to_95_percent_voxel_accuracy() {
     let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/semantickitti");
     if !data.is_dir() {
         eprintln!("skipped: {} is missing", data.display());
@@ -25,12 +26,12 @@ fn fits_one_real_scan() {
     let schema = LabelSchema::load("semantic-kitti-6").unwrap();
     let classes = schema.map_labels(&seq.label_path("000000"), cloud.labels.as_ref().unwrap()).unwrap();
     let mut cfg = RunConfig::default();
-    cfg.preprocess.sample.n_v = 2048;
+    cfg.preprocess.sample.n_v = 1024;
     cfg.model.edge_channels = vec![32, 32, 64];
     cfg.model.recons = vec![128, 64];
     cfg.model.seg = vec![32, 16];
     cfg.model.dropout = 0.0;
-    cfg.train = TrainConfig { epochs: 30, batch_size: 1, samples_per_scan: 8, lr: 1e-2, ..TrainConfig::default() };
+    cfg.train = TrainConfig { epochs: 110, batch_size: 1, samples_per_scan: 8, lr: 1e-2, ..TrainConfig::default() };
     cfg.train.augment.rotate_z = false;
     cfg.resolve();
     let map = LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&classes), center_points: cloud.len() };
@@ -52,6 +53,6 @@ fn fits_one_real_scan() {
     let acc = scored.iter().filter(|(t, p)| t == p).count() as f64 / scored.len() as f64;
     let secs = started.elapsed().as_secs_f64();
     eprintln!("{} voxels, {} steps, accuracy {:.3}, {secs:.1} s", scan.len(), summary.steps, acc);
-    assert!(acc >= 0.88, "voxel accuracy {acc:.3}");
-    assert!(secs < 120.0, "took {secs:.1} s");
+    assert!(acc >= 0.95, "voxel accuracy {acc:.3}");
+    assert!(secs < 90.0, "took {secs:.1} s");
 }
