@@ -24,11 +24,11 @@ enum Command {
     Info(cmd::info::InfoArgs),
     /// Write a synthetic labelled LiDAR sequence in the SemanticKITTI layout.
     Simulate(cmd::simulate::SimulateArgs),
-    /// Train GIDSeg on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
-    Train(cmd::train::TrainArgs),
     /// Preprocess a dataset into the network's cache (voxels, neighbours, PIM features, sparse labels).
     Preprocess(cmd::preprocess::PreprocessArgs),
-    /// Benchmarks: preprocessing of one scan (and, later, training and inference).
+    /// Train GIDSeg on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
+    Train(cmd::train::TrainArgs),
+    /// Benchmarks on real scans: preprocessing steps, a training step, forward inference.
     Bench(cmd::bench::BenchArgs),
 }
 
