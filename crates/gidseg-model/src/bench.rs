@@ -39,12 +39,6 @@ fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
-}
-
 /// Times `runs` training steps (after one warm-up) or forward passes on `scan`.
 pub fn bench_network(
     scan: &ScanData,
@@ -94,7 +88,7 @@ pub fn bench_network(
         n_v,
         threads: rayon::current_num_threads(),
         runs,
-        median_ms: median(&mut times),
+        median_ms: gidseg_geom::bench::median(&mut times),
         min_ms,
         peak_rss_mb: peak_rss_mb(),
     })

@@ -94,8 +94,7 @@ impl CustomOp1 for GatherMax {
         let argmax = self.argmax.lock().expect("argmax lock");
         fn scatter<T: WithDType>(g: Vec<T>, argmax: &[u32], src_rows: usize, c: usize) -> Vec<T> {
             let mut grad = vec![T::zero(); src_rows * c];
-            for (i, (gr, am)) in g.chunks_exact(c).zip(argmax.chunks_exact(c)).enumerate() {
-                let _ = i;
+            for (gr, am) in g.chunks_exact(c).zip(argmax.chunks_exact(c)) {
                 for ch in 0..c {
                     grad[am[ch] as usize * c + ch] += gr[ch];
                 }

@@ -124,12 +124,13 @@ impl TopM {
         self.seed = seed;
         let last = m - 1;
         let mut thr = self.d[last];
-        // With a seeded start every candidate is scanned (a seed may be re-met: `insert` skips it).
-        let m = if self.seed_from_previous { 0 } else { m };
+        // With a seeded start every candidate is scanned (a seed may be re-met: `insert` skips it);
+        // otherwise the first m are already held.
+        let first_candidate = if self.seed_from_previous { 0 } else { m };
         // Most candidates lose to the current m-th best: test a chunk's minimum first (fixed-size, so
         // it vectorises), and walk the chunk only when something in it can enter.
         const CHUNK: usize = 16;
-        let mut j0 = m;
+        let mut j0 = first_candidate;
         while j0 + CHUNK <= n {
             let g: &[f32; CHUNK] = gram_row[j0..j0 + CHUNK].try_into().expect("chunk");
             let nn: &[f32; CHUNK] = norms[j0..j0 + CHUNK].try_into().expect("chunk");

@@ -71,13 +71,9 @@ impl Params {
         self.vars.iter()
     }
 
-    /// The variables whose names start with one of `prefixes` (an optimiser's share of the model).
-    pub fn vars_with_prefix(&self, prefixes: &[&str]) -> Vec<(String, Var)> {
-        self.vars
-            .iter()
-            .filter(|(k, _)| prefixes.iter().any(|p| k.starts_with(p)))
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect()
+    /// The variables whose names satisfy `keep` (an optimiser's share of the model).
+    pub fn vars_where(&self, keep: impl Fn(&str) -> bool) -> Vec<(String, Var)> {
+        self.vars.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.clone())).collect()
     }
 
     pub fn len(&self) -> usize {

@@ -27,15 +27,9 @@ pub struct Trainer {
 
 impl Trainer {
     pub fn new(net: GidSegNet, params: Params, adam: AdamConfig, lambda_adv: f64) -> Result<Self> {
-        let all: Vec<String> = params.vars().map(|(k, _)| k.clone()).collect();
-        let net_prefixes: Vec<&str> =
-            all.iter().filter(|k| !k.starts_with(DISCRIMINATOR_PREFIX)).map(|s| s.as_str()).collect();
-        let opt_net = Adam::new(params.vars_with_prefix(&net_prefixes), adam)?;
-        let opt_disc = if net.has_discriminator() {
-            Some(Adam::new(params.vars_with_prefix(&[DISCRIMINATOR_PREFIX]), adam)?)
-        } else {
-            None
-        };
+        let is_disc = |name: &str| name.starts_with(DISCRIMINATOR_PREFIX);
+        let opt_net = Adam::new(params.vars_where(|n| !is_disc(n)), adam)?;
+        let opt_disc = if net.has_discriminator() { Some(Adam::new(params.vars_where(is_disc), adam)?) } else { None };
         Ok(Trainer { net, params, opt_net, opt_disc, lambda_adv })
     }
 
