@@ -2,7 +2,7 @@
 //! each timed, run in the caller's rayon pool.
 //!
 //! Steps, as the reference does them (window 0): crop to the xy circle -> 0.1 m voxels (centroid and
-//! mean intensity) -> 0.2 m voxels -> N_v seeded samples of the 0.2 m cloud -> the neighbour grid on
+//! mean intensity) -> 0.2 m voxels (merged from the 0.1 m ones) -> N_v seeded samples of the 0.2 m cloud -> the neighbour grid on
 //! the 0.1 m cloud -> K neighbours within R of each sample -> PIM features -> broadcast of N_v labels
 //! to every raw point by its nearest sample (grid over the samples included).
 
@@ -51,7 +51,7 @@ pub fn run_once(cloud: &PointCloud, cfg: &Config) -> Result<([f64; 8], RunSizes)
     lap(0, &mut t, false);
     let dense = VoxelGrid::new(&crop.xyz, Some(&crop.intensity), cfg.voxel.dense)?;
     lap(1, &mut t, false);
-    let global = VoxelGrid::new(&crop.xyz, Some(&crop.intensity), cfg.voxel.global)?;
+    let global = dense.coarser(&crop.xyz, Some(&crop.intensity), cfg.voxel.global)?;
     lap(2, &mut t, false);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let s = sample_uniform(global.len(), cfg.sample.n_v, &mut rng);

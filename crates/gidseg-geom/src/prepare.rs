@@ -108,8 +108,8 @@ pub fn prepare(map: &LocalMap, cfg: &Config, name: &str) -> Result<PreparedScan>
         v.map_or_else(|| vec![IGNORE; keep.len()], |v| keep.iter().map(|&i| v[i as usize]).collect())
     };
     let (classes, sparse) = (pick(map.classes), pick(map.sparse));
-    let dense = VoxelGrid::new(&xyz, Some(&intensity), cfg.voxel.dense).map_err(|e| e.at(name))?;
-    let global = VoxelGrid::new(&xyz, Some(&intensity), cfg.voxel.global).map_err(|e| e.at(name))?;
+    let (dense, global) =
+        VoxelGrid::nested(&xyz, Some(&intensity), cfg.voxel.dense, cfg.voxel.global).map_err(|e| e.at(name))?;
     let grid = NeighborGrid::new(&dense.centroids, cfg.neighbors.radius).map_err(|e| e.at(name))?;
     let k = cfg.neighbors.k;
     let nb = radius_knn(&grid, &global.centroids, k, cfg.neighbors.radius);

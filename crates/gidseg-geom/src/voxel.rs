@@ -25,6 +25,8 @@ pub struct VoxelGrid {
     pub counts: Vec<u32>,
     /// `point_voxel[i]`: the voxel holding input point i.
     pub point_voxel: Vec<u32>,
+    /// Integer cell of each voxel, `floor(p * (1 / size))` per axis.
+    pub cells: Vec<[i32; 3]>,
 }
 
 /// Temporaries of [`VoxelGrid::new`], kept per thread so that a run over many scans does not hand
@@ -246,11 +248,119 @@ impl VoxelGrid {
                 grid.intensity.push((sum[3] / c) as f32);
             }
             grid.counts.push(count);
+            let mask = |bits: u32| (1u64 << bits) - 1;
+            grid.cells.push([
+                (k >> sy) as i32 + b.min[0],
+                ((k >> sz) & mask(b.bits[1])) as i32 + b.min[1],
+                (k & mask(b.bits[2])) as i32 + b.min[2],
+            ]);
         }
         for pv in grid.point_voxel.iter_mut() {
             *pv = s.run_voxel[*pv as usize];
         }
         grid
+    }
+
+    /// The dense and the global grid of the same points. Where the global size is a power-of-two
+    /// multiple of the dense one (0.2 = 2 x 0.1 m), the global grid is [`VoxelGrid::coarsen`]ed from
+    /// the dense voxels instead of binning every point again: the same voxels, each global voxel the
+    /// union of whole dense voxels, in less than half the time.
+    pub fn nested(
+        xyz: &[[f32; 3]],
+        intensity: Option<&[f32]>,
+        dense: f32,
+        global: f32,
+    ) -> Result<(VoxelGrid, VoxelGrid)> {
+        let fine = VoxelGrid::new(xyz, intensity, dense)?;
+        let coarse = fine.coarser(xyz, intensity, global)?;
+        Ok((fine, coarse))
+    }
+
+    /// The grid of `size` over the points this grid was built from (`xyz`, `intensity`): coarsened
+    /// from this grid where [`VoxelGrid::coarsen`] can, else binned from the points.
+    pub fn coarser(&self, xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32) -> Result<VoxelGrid> {
+        match self.coarsen(size) {
+            Some(g) => Ok(g),
+            None => VoxelGrid::new(xyz, intensity, size),
+        }
+    }
+
+    /// This grid's voxels merged into voxels of `size`, a power-of-two multiple of this grid's size
+    /// whose inverse is exactly that multiple of the inverse (as for 0.1 and 0.2 m), so that
+    /// `floor(p / size)` is this grid's cell halved (and so on) for every point: the result bins the
+    /// points exactly as `VoxelGrid::new(.., size)` does, with the same voxel order. Centroids are
+    /// count-weighted means of these centroids (equal to the direct ones within f32 rounding).
+    /// `None` where `size` is no such multiple.
+    pub fn coarsen(&self, size: f32) -> Option<VoxelGrid> {
+        let factor = (size / self.size).round();
+        let exact = (2.0..1024.0).contains(&factor)
+            && (factor as u32).is_power_of_two()
+            && (1.0 / size) * factor == 1.0 / self.size;
+        if !exact {
+            return None;
+        }
+        let mut grid = VoxelGrid { size, ..Default::default() };
+        if self.is_empty() {
+            return Some(grid);
+        }
+        let shift = (factor as u32).trailing_zeros();
+        let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
+        for c in &self.cells {
+            for a in 0..3 {
+                lo[a] = lo[a].min(c[a] >> shift);
+                hi[a] = hi[a].max(c[a] >> shift);
+            }
+        }
+        let bits: [u32; 3] = std::array::from_fn(|a| 64 - ((hi[a] as i64 - lo[a] as i64) as u64).leading_zeros());
+        let (sy, sz) = (bits[1] + bits[2], bits[2]);
+        let key_of = |c: &[i32; 3]| -> u64 {
+            let d = |a: usize| ((c[a] >> shift) - lo[a]) as u32 as u64;
+            (d(0) << sy) | (d(1) << sz) | d(2)
+        };
+        let key_bits = bits.iter().sum::<u32>();
+        // (coarse key, fine voxel) pairs packed in one u64 (the key has at most the fine key's bits
+        // less one an axis, and the fine key plus a voxel index fit 64 bits for any real scan; wider
+        // ones are left to the direct build), radix sorted; the sort is stable.
+        let idx_bits = 64 - ((self.len() - 1) as u64).leading_zeros().min(63);
+        if key_bits + idx_bits > 64 {
+            return None;
+        }
+        let mask = (1u64 << idx_bits) - 1;
+        let mut keyed: Vec<u64> =
+            self.cells.iter().enumerate().map(|(v, c)| (key_of(c) << idx_bits) | v as u64).collect();
+        let mut buf = Vec::new();
+        crate::radix::sort_by_key(&mut keyed, &mut buf, key_bits, |x| x >> idx_bits);
+        let mut fine_to_coarse = vec![0u32; self.len()];
+        let with_intensity = !self.intensity.is_empty();
+        let mut i = 0;
+        while i < keyed.len() {
+            let k = keyed[i] >> idx_bits;
+            let v0 = (keyed[i] & mask) as usize;
+            let id = grid.centroids.len() as u32;
+            let (mut sum, mut count) = ([0f64; 4], 0u32);
+            while i < keyed.len() && keyed[i] >> idx_bits == k {
+                let v = (keyed[i] & mask) as usize;
+                let n = self.counts[v] as f64;
+                for a in 0..3 {
+                    sum[a] += self.centroids[v][a] as f64 * n;
+                }
+                if with_intensity {
+                    sum[3] += self.intensity[v] as f64 * n;
+                }
+                count += self.counts[v];
+                fine_to_coarse[v] = id;
+                i += 1;
+            }
+            let c = count as f64;
+            grid.centroids.push([(sum[0] / c) as f32, (sum[1] / c) as f32, (sum[2] / c) as f32]);
+            if with_intensity {
+                grid.intensity.push((sum[3] / c) as f32);
+            }
+            grid.counts.push(count);
+            grid.cells.push(self.cells[v0].map(|x| x >> shift));
+        }
+        grid.point_voxel = self.point_voxel.iter().map(|&v| fine_to_coarse[v as usize]).collect();
+        Some(grid)
     }
 
     pub fn len(&self) -> usize {
@@ -344,6 +454,38 @@ mod tests {
         assert_eq!(&order[start[1] as usize..start[2] as usize], &[0, 1]);
         let m = g.mean(&[0.2, 0.4, 0.9, 1.0]);
         assert!((m[1] - 0.3).abs() < 1e-6 && m[2] == 0.9 && m[0] == 1.0);
+    }
+
+    #[test]
+    fn coarsened_grid_bins_points_as_a_direct_one() {
+        // A ring-like cloud around the origin, negative coordinates and voxel borders included.
+        let mut s = 7u64;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut xyz: Vec<[f32; 3]> =
+            (0..20000).map(|_| [r() * 20.0 - 10.0, r() * 20.0 - 10.0, r() * 3.0 - 1.5]).collect();
+        xyz.extend([[0.0, 0.0, 0.0], [-0.1, 0.2, -0.2], [0.1, -0.1, 0.3], [-0.2, -0.2, -0.2]]);
+        let intensity: Vec<f32> = (0..xyz.len()).map(|i| (i % 13) as f32 / 13.0).collect();
+        let fine = VoxelGrid::new(&xyz, Some(&intensity), 0.1).unwrap();
+        let direct = VoxelGrid::new(&xyz, Some(&intensity), 0.2).unwrap();
+        let coarse = fine.coarsen(0.2).expect("0.2 m is twice 0.1 m");
+        assert_eq!(
+            (coarse.point_voxel.clone(), coarse.counts.clone()),
+            (direct.point_voxel.clone(), direct.counts.clone())
+        );
+        assert_eq!(coarse.cells, direct.cells);
+        for (a, b) in coarse.centroids.iter().zip(&direct.centroids) {
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() <= 2e-6 * (1.0 + b[k].abs())), "{a:?} {b:?}");
+        }
+        for (a, b) in coarse.intensity.iter().zip(&direct.intensity) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        // Sizes that are not a power-of-two multiple are built from the points instead.
+        assert!(fine.coarsen(0.3).is_none() && fine.coarsen(0.1).is_none());
+        let (f2, g2) = VoxelGrid::nested(&xyz, Some(&intensity), 0.1, 0.3).unwrap();
+        assert_eq!((f2, g2), (fine, VoxelGrid::new(&xyz, Some(&intensity), 0.3).unwrap()));
     }
 
     #[test]
