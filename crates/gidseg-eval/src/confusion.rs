@@ -5,6 +5,10 @@
 //! whatever was predicted. One deliberate difference, for small test sets: a class with no point in
 //! the ground truth and none predicted has no IoU (`None`) and is left out of the means, where the
 //! official script would count it as 0. On a full dataset every class occurs and the two agree.
+//!
+//! A point *predicted* as an ignored (or unknown) class is kept in a "no class" column. [`ConfusionMatrix::metrics`]
+//! scores it as a miss of its true class; [`ConfusionMatrix::official_metrics`] drops it, as the official script
+//! does (it zeroes the ignored class's column as well as its row), for numbers comparable with published ones.
 
 use gidseg_io::schema::IGNORE;
 use serde::{Deserialize, Serialize};
@@ -14,6 +18,8 @@ use serde::{Deserialize, Serialize};
 pub struct ConfusionMatrix {
     pub classes: usize,
     counts: Vec<u64>,
+    /// Points skipped because their ground truth is ignored (kept so reports can say how many went).
+    ignored_truth: u64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,7 +51,7 @@ pub struct Metrics {
 
 impl ConfusionMatrix {
     pub fn new(classes: usize) -> Self {
-        ConfusionMatrix { classes, counts: vec![0; classes * (classes + 1)] }
+        ConfusionMatrix { classes, counts: vec![0; classes * (classes + 1)], ignored_truth: 0 }
     }
 
     /// The extra prediction column for "no class" (an ignored or unknown predicted label).
@@ -64,6 +70,7 @@ impl ConfusionMatrix {
     #[inline]
     pub fn add(&mut self, truth: u16, pred: u16) {
         if truth == IGNORE || truth as usize >= self.classes {
+            self.ignored_truth += 1;
             return;
         }
         let p = if (pred as usize) < self.classes { pred as usize } else { self.none_column() };
@@ -83,6 +90,7 @@ impl ConfusionMatrix {
         for (a, b) in self.counts.iter_mut().zip(&other.counts) {
             *a += b;
         }
+        self.ignored_truth += other.ignored_truth;
     }
 
     /// Points of class `truth` predicted as `pred` (`pred == classes`: predicted as no class).
@@ -100,30 +108,57 @@ impl ConfusionMatrix {
         self.counts.iter().sum()
     }
 
-    /// The metrics, with `names[c]` naming class c.
+    /// Points that were added but not scored, their ground truth being ignored.
+    pub fn ignored_truth(&self) -> u64 {
+        self.ignored_truth
+    }
+
+    /// Scored points predicted as no class (an ignored or unknown predicted label).
+    pub fn predicted_none(&self) -> u64 {
+        (0..self.classes).map(|t| self.get(t, self.none_column())).sum()
+    }
+
+    /// The metrics, with `names[c]` naming class c; a prediction of no class is a miss of the true class.
     pub fn metrics(&self, names: &[&str]) -> Metrics {
+        self.metrics_with(names, true)
+    }
+
+    /// The metrics as semantic-kitti-api's `iouEval` computes them: a point predicted as no class counts
+    /// nowhere (not in OA, not as a false negative, not in `support`), so `points` is the scored points less
+    /// [`Self::predicted_none`]. The one kept difference is the module's: a class absent from both the ground
+    /// truth and the prediction has no IoU and is left out of the means; a class whose every true point was
+    /// predicted as no class has IoU and accuracy 0.
+    pub fn official_metrics(&self, names: &[&str]) -> Metrics {
+        self.metrics_with(names, false)
+    }
+
+    fn metrics_with(&self, names: &[&str], none_is_a_miss: bool) -> Metrics {
         let n = self.classes;
         let mut per_class = Vec::with_capacity(n);
         let mut correct = 0;
         for c in 0..n {
             let tp = self.get(c, c);
-            let support: u64 = (0..=n).map(|p| self.get(c, p)).sum();
+            let in_truth: u64 = (0..=n).map(|p| self.get(c, p)).sum();
+            let support = if none_is_a_miss { in_truth } else { in_truth - self.get(c, self.none_column()) };
             let predicted: u64 = (0..n).map(|t| self.get(t, c)).sum();
             let (fp, fn_) = (predicted - tp, support - tp);
             correct += tp;
             let denom = tp + fp + fn_;
+            let ratio = |num: u64, den: u64| if den > 0 { num as f64 / den as f64 } else { 0.0 };
+            // Whether a class has an IoU depends on the truth before dropping predictions of no class, so a
+            // class whose every point was predicted as ignored scores 0 (as officially), not "absent".
             per_class.push(ClassMetrics {
                 name: names.get(c).map(|s| s.to_string()).unwrap_or_else(|| format!("class {c}")),
                 support,
                 tp,
                 fp,
                 fn_,
-                iou: (denom > 0).then(|| tp as f64 / denom as f64),
-                acc: (support > 0).then(|| tp as f64 / support as f64),
+                iou: (in_truth > 0 || predicted > 0).then(|| ratio(tp, denom)),
+                acc: (in_truth > 0).then(|| ratio(tp, support)),
             });
         }
         let mean = |v: Vec<f64>| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
-        let total = self.total();
+        let total = if none_is_a_miss { self.total() } else { self.total() - self.predicted_none() };
         Metrics {
             oa: if total > 0 { correct as f64 / total as f64 } else { 0.0 },
             macc: mean(per_class.iter().filter_map(|c| c.acc).collect()),
@@ -170,6 +205,27 @@ mod tests {
         assert_eq!((m.per_class[0].tp, m.per_class[0].fp, m.per_class[0].fn_), (1, 0, 1));
         assert_eq!(m.per_class[1].iou, Some(1.0));
         assert!((m.oa - 2.0 / 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn official_metrics_drop_a_prediction_of_no_class() {
+        let mut cm = ConfusionMatrix::new(2);
+        cm.add_all(&[0, 0, 1, IGNORE], &[0, IGNORE, 1, 0]);
+        assert_eq!((cm.total(), cm.predicted_none(), cm.ignored_truth()), (3, 1, 1));
+        let m = cm.official_metrics(&["a", "b"]);
+        assert_eq!(m.points, 2);
+        assert_eq!((m.per_class[0].tp, m.per_class[0].fp, m.per_class[0].fn_, m.per_class[0].support), (1, 0, 0, 1));
+        assert_eq!((m.oa, m.macc, m.miou), (1.0, 1.0, 1.0));
+        // The default metrics still count it as a miss.
+        assert_eq!(cm.metrics(&["a", "b"]).per_class[0].fn_, 1);
+
+        // A class whose every point is predicted as no class is not absent: it scores 0, not `None`.
+        let mut cm = ConfusionMatrix::new(3);
+        cm.add_all(&[0, 0, 1, 1], &[0, 0, IGNORE, IGNORE]);
+        let m = cm.official_metrics(&["a", "b", "c"]);
+        assert_eq!((m.per_class[1].support, m.per_class[1].iou, m.per_class[1].acc), (0, Some(0.0), Some(0.0)));
+        assert_eq!((m.per_class[2].iou, m.per_class[2].acc), (None, None));
+        assert_eq!((m.oa, m.macc, m.miou, m.points), (1.0, 0.5, 0.5, 2));
     }
 
     #[test]

@@ -155,8 +155,21 @@ pub struct Unit {
 
 #[derive(Debug, Clone)]
 enum UnitKind {
-    Scan { seq: Sequence, names: Arc<Vec<String>>, t: usize, to_world: Option<Arc<Vec<Transform>>> },
-    File { path: PathBuf, labels: Option<PathBuf> },
+    Scan {
+        seq: Sequence,
+        names: Arc<Vec<String>>,
+        t: usize,
+        to_world: Option<Arc<Vec<Transform>>>,
+    },
+    File {
+        path: PathBuf,
+        labels: Option<PathBuf>,
+    },
+    /// A scan file outside a sequence layout: no poses, so no accumulation.
+    LoneScan {
+        path: PathBuf,
+        labels: Option<PathBuf>,
+    },
 }
 
 /// The sparse label file a user made for a scan or file, in `labels_dir` (same layout).
@@ -254,6 +267,112 @@ pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg
     Ok(units)
 }
 
+impl Unit {
+    /// The unit's source cloud file (a scan or a pose-less cloud).
+    pub fn cloud_path(&self) -> PathBuf {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => seq.scan_path(&names[*t]),
+            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => path.clone(),
+        }
+    }
+
+    /// The SemanticKITTI sequence and scan name of a scan unit inside a sequence layout.
+    pub fn sequence_scan(&self) -> Option<(&Sequence, &str)> {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => Some((seq, names[*t].as_str())),
+            _ => None,
+        }
+    }
+}
+
+/// `DIR/sequences/NN/velodyne/NAME.bin` -> (DIR, NN): a scan inside a SemanticKITTI layout.
+fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
+    let seq_dir = dir.parent()?;
+    let sequences = seq_dir.parent()?;
+    (dir.file_name()? == "velodyne" && sequences.file_name()? == "sequences").then(|| {
+        (
+            sequences.parent().unwrap_or(Path::new("")).to_path_buf(),
+            seq_dir.file_name().unwrap().to_string_lossy().into(),
+        )
+    })
+}
+
+/// The dataset kind a cloud file belongs to, by its format; `None` for label files and unknown ones.
+fn dataset_of(path: &Path) -> Option<Dataset> {
+    match gidseg_io::Format::detect(path).ok()? {
+        gidseg_io::Format::RawBin { .. } => Some(Dataset::SemanticKitti),
+        gidseg_io::Format::Semantic3dTxt => Some(Dataset::Semantic3d),
+        gidseg_io::Format::Las { .. } => Some(Dataset::Las),
+        gidseg_io::Format::Ply => Some(Dataset::Ply),
+        _ => None,
+    }
+}
+
+/// The units of whatever a user points prediction at: a dataset root (`sequences/NN/...`, limited
+/// to `sequences` when given), a sequence's `velodyne` folder, one scan of a sequence (accumulated
+/// with its neighbours as `cfg` says), a lone scan file, a LAS / LAZ / PLY / Semantic3D file, or a
+/// folder of such files. Each with the dataset kind it is read as.
+pub fn units_for_input(path: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<(Dataset, Unit)>> {
+    let kitti = |root: &Path, seqs: Option<&[String]>| -> Result<Vec<(Dataset, Unit)>> {
+        Ok(discover(Dataset::SemanticKitti, root, seqs, cfg)?
+            .into_iter()
+            .map(|u| (Dataset::SemanticKitti, u))
+            .collect())
+    };
+    if path.is_dir() {
+        if path.join("sequences").is_dir() {
+            return kitti(path, sequences);
+        }
+        if let Some((root, seq)) = kitti_layout(path) {
+            return kitti(&root, Some(&[seq]));
+        }
+        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| gidseg_io::Error::io(path, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && dataset_of(p).is_some())
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::input(path, format!("no point-cloud files here ({})", gidseg_io::Format::SUPPORTED)));
+        }
+        return files.iter().map(|f| single_file_unit(f, cfg)).collect();
+    }
+    if !path.exists() {
+        return Err(gidseg_io::Error::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)).into());
+    }
+    single_file_unit(path, cfg).map(|u| vec![u])
+}
+
+/// The unit of one cloud file (see [`units_for_input`]).
+fn single_file_unit(path: &Path, cfg: &Config) -> Result<(Dataset, Unit)> {
+    let dataset = dataset_of(path).ok_or_else(|| {
+        Error::input(path, format!("not a point-cloud file to predict (supported: {})", gidseg_io::Format::SUPPORTED))
+    })?;
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    if dataset == Dataset::SemanticKitti {
+        if let Some((root, seq)) = path.parent().and_then(kitti_layout) {
+            let id = format!("{seq}/{stem}");
+            let unit = discover(Dataset::SemanticKitti, &root, Some(&[seq]), cfg)?
+                .into_iter()
+                .find(|u| u.id == id)
+                .ok_or_else(|| Error::input(path, "scan not found in its sequence"))?;
+            return Ok((dataset, unit));
+        }
+        let labels = path.parent().and_then(|d| d.parent()).map(|d| d.join("labels").join(format!("{stem}.label")));
+        let labels = labels.filter(|p| p.exists());
+        let mut sources = vec![path.to_path_buf()];
+        sources.extend(labels.iter().cloned());
+        return Ok((
+            dataset,
+            Unit { id: stem, sources, kind: UnitKind::LoneScan { path: path.to_path_buf(), labels } },
+        ));
+    }
+    let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());
+    let mut sources = vec![path.to_path_buf()];
+    sources.extend(labels.iter().cloned());
+    Ok((dataset, Unit { id: stem, sources, kind: UnitKind::File { path: path.to_path_buf(), labels } }))
+}
+
 /// The label schema of a run: the config's, else the paper's six classes for SemanticKITTI, else
 /// the format's own.
 pub fn schema_for(dataset: Dataset, cfg: &Config, units: &[Unit]) -> Result<LabelSchema> {
@@ -261,7 +380,7 @@ pub fn schema_for(dataset: Dataset, cfg: &Config, units: &[Unit]) -> Result<Labe
         (Some(s), _) => s.clone(),
         (None, Dataset::SemanticKitti) => "semantic-kitti-6".to_string(),
         (None, _) => match units.iter().find_map(|u| match &u.kind {
-            UnitKind::File { path, .. } => Some(path.clone()),
+            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => Some(path.clone()),
             _ => None,
         }) {
             Some(p) => gidseg_io::Format::detect(&p)?.default_schema().to_string(),
@@ -360,7 +479,7 @@ fn predicted_files(unit: &Unit, dataset: Dataset, cfg: &Config) -> Option<Vec<St
             }
             Some(f)
         }
-        UnitKind::File { .. } => None,
+        UnitKind::File { .. } | UnitKind::LoneScan { .. } => None,
     }
 }
 
@@ -509,6 +628,162 @@ fn classes_and_sparse(
     Ok((classes, sparse))
 }
 
+/// One prepared part of a unit: a scan's local map, or one sub-map tile of a file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedPart {
+    pub scan: PreparedScan,
+    /// Tiles only: each tile point's index in the unit's cloud.
+    pub point_index: Option<Vec<u32>>,
+    /// Where the part's origin lies in the source's frame (zero for scans, the tile's xy centre).
+    pub offset: [f64; 3],
+    /// Points the part was made from (the whole local map for a scan, the tile's for a tile).
+    pub points: usize,
+    /// The part's own points in its frame: the centre scan's (the local map's first points), or
+    /// the tile's; what prediction labels point by point.
+    pub own_xyz: Vec<[f32; 3]>,
+}
+
+/// A unit made ready for the network: its parts and the cloud its points came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedUnit {
+    /// The centre scan (for a scan unit) or the whole file (for a file unit), raw labels included
+    /// where the source has them.
+    pub cloud: PointCloud,
+    /// Points read in all (every scan of the local map, or the file).
+    pub points_read: usize,
+    pub parts: Vec<PreparedPart>,
+    /// The centre scan's (or file's) raw labels and sparse annotation, for `sparse.export`.
+    pub annotation: Option<(Vec<u32>, Vec<u16>)>,
+}
+
+/// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
+/// ignores whatever labels the sources hold (prediction of data labelled in another schema).
+pub fn prepare_unit(
+    unit: &Unit,
+    dataset: Dataset,
+    cfg: &Config,
+    schema: &LabelSchema,
+    with_labels: bool,
+) -> Result<PreparedUnit> {
+    match &unit.kind {
+        UnitKind::Scan { seq, names, t, to_world } => {
+            let mut map =
+                accumulate_scans(seq, names, *t, cfg.accumulate.window, to_world.as_ref().map(|v| v.as_slice()))?;
+            if !with_labels {
+                map.cloud.labels = None;
+            }
+            // Classes and annotations scan by scan (each scan's annotation is its own, seeded by its name).
+            let (mut classes, mut sparse) = (Vec::with_capacity(map.cloud.len()), Vec::with_capacity(map.cloud.len()));
+            let mut annotation = None;
+            let mut at = 0;
+            for (name, &n) in map.scans.iter().zip(&map.scan_points) {
+                let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
+                let scan_id = format!("{}/{name}", seq.id);
+                let (c, s) = classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id)?;
+                if at == 0 {
+                    annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
+                }
+                classes.extend(c);
+                sparse.extend(s);
+                at += n;
+            }
+            let labelled = map.cloud.labels.is_some();
+            let local = LocalMap {
+                cloud: &map.cloud,
+                classes: labelled.then_some(&classes[..]),
+                sparse: labelled.then_some(&sparse[..]),
+                center_points: map.center_points,
+            };
+            let scan = prepare(&local, cfg, &unit.id)?;
+            let points_read = map.cloud.len();
+            let mut cloud = map.cloud;
+            cloud.xyz.truncate(map.center_points);
+            cloud.intensity.truncate(map.center_points);
+            if let Some(l) = &mut cloud.labels {
+                l.truncate(map.center_points);
+            }
+            let part = PreparedPart {
+                scan,
+                point_index: None,
+                offset: [0.0; 3],
+                points: points_read,
+                own_xyz: cloud.xyz.clone(),
+            };
+            Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
+        }
+        UnitKind::LoneScan { path, labels } => {
+            let mut cloud = gidseg_io::read_cloud(path)?;
+            if let (Some(lp), true) = (labels, with_labels) {
+                cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?);
+            }
+            let label_path = labels.clone().unwrap_or_else(|| path.clone());
+            let (classes, sparse) =
+                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let labelled = cloud.labels.is_some();
+            let local = LocalMap {
+                cloud: &cloud,
+                classes: labelled.then_some(&classes[..]),
+                sparse: labelled.then_some(&sparse[..]),
+                center_points: cloud.len(),
+            };
+            let scan = prepare(&local, cfg, &unit.id)?;
+            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse));
+            let part = PreparedPart {
+                scan,
+                point_index: None,
+                offset: [0.0; 3],
+                points: cloud.len(),
+                own_xyz: cloud.xyz.clone(),
+            };
+            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
+        }
+        UnitKind::File { path, labels } => {
+            let mut cloud = gidseg_io::read_cloud(path)?;
+            if let (Some(lp), true) = (labels, with_labels) {
+                cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?);
+            }
+            if !with_labels {
+                cloud.labels = None;
+            }
+            cloud.check_consistent().map_err(|m| Error::input(path, m))?;
+            let dropped = cloud.count_non_finite();
+            if dropped > 0 {
+                tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
+            }
+            let label_path = labels.clone().unwrap_or_else(|| path.clone());
+            let (classes, sparse) =
+                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
+            // Tiles are no crop: every point of a tile is kept.
+            let mut tile_cfg = cfg.clone();
+            tile_cfg.accumulate.crop_radius = f32::INFINITY;
+            let labelled = cloud.labels.is_some();
+            let mut parts = Vec::new();
+            for tile in tile_submaps(&cloud.xyz, cfg.accumulate.submap) {
+                let (sub, offset) = tile_cloud(&cloud, &tile, cfg.accumulate.submap);
+                let pick = |v: &[u16]| -> Vec<u16> { tile.points.iter().map(|&i| v[i as usize]).collect() };
+                let (c, s) = (pick(&classes), pick(&sparse));
+                let local = LocalMap {
+                    cloud: &sub,
+                    classes: labelled.then_some(&c[..]),
+                    sparse: labelled.then_some(&s[..]),
+                    center_points: sub.len(),
+                };
+                let name = format!("{}/{}", unit.id, tile.id());
+                let scan = prepare(&local, &tile_cfg, &name)?;
+                parts.push(PreparedPart {
+                    scan,
+                    point_index: Some(tile.points),
+                    offset,
+                    points: sub.len(),
+                    own_xyz: sub.xyz,
+                });
+            }
+            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts, annotation })
+        }
+    }
+}
+
 /// Makes a unit's entries.
 fn process(
     unit: &Unit,
@@ -533,83 +808,26 @@ fn process(
             ("offset".to_string(), serde_json::to_string(&offset).expect("floats serialise")),
         ])
     };
-    let mut rec = EntryRecord { files: Vec::new(), sources: stamps.to_vec(), points: 0, voxels: 0 };
-    match &unit.kind {
-        UnitKind::Scan { seq, names, t, to_world } => {
-            let map = accumulate_scans(seq, names, *t, cfg.accumulate.window, to_world.as_ref().map(|v| v.as_slice()))?;
-            // Classes and annotations scan by scan (each scan's annotation is its own, seeded by its name).
-            let (mut classes, mut sparse) = (Vec::with_capacity(map.cloud.len()), Vec::with_capacity(map.cloud.len()));
-            let mut at = 0;
-            for (name, &n) in map.scans.iter().zip(&map.scan_points) {
-                let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
-                let scan_id = format!("{}/{name}", seq.id);
-                let (c, s) = classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id)?;
-                if at == 0 && cfg.sparse.export {
-                    let raw = raw.map_or_else(|| vec![0; n], |r| r.to_vec());
-                    let rel = export_path(dataset, &unit.id);
-                    write_sparse_file(&out.join(&rel), &raw, &s)?;
-                    rec.files.push(rel);
-                }
-                classes.extend(c);
-                sparse.extend(s);
-                at += n;
-            }
-            let labelled = map.cloud.labels.is_some();
-            let local = LocalMap {
-                cloud: &map.cloud,
-                classes: labelled.then_some(&classes[..]),
-                sparse: labelled.then_some(&sparse[..]),
-                center_points: map.center_points,
-            };
-            let prepared = prepare(&local, cfg, &unit.id)?;
-            let rel = format!("{}.safetensors", unit.id);
-            write_entry(&out.join(&rel), &prepared, None, cfg, meta(map.cloud.len(), &prepared, [0.0; 3]))?;
-            rec.files.insert(0, rel);
-            rec.points = map.cloud.len();
-            rec.voxels = prepared.len();
-        }
-        UnitKind::File { path, labels } => {
-            let mut cloud = gidseg_io::read_cloud(path)?;
-            if let Some(lp) = labels {
-                cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?);
-            }
-            cloud.check_consistent().map_err(|m| Error::input(path, m))?;
-            let dropped = cloud.count_non_finite();
-            if dropped > 0 {
-                tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
-            }
-            let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) =
-                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
-            if cfg.sparse.export {
-                let raw = cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]);
-                let rel = export_path(dataset, &unit.id);
-                write_sparse_file(&out.join(&rel), &raw, &sparse)?;
-                rec.files.push(rel);
-            }
-            // Tiles are no crop: every point of a tile is kept.
-            let mut tile_cfg = cfg.clone();
-            tile_cfg.accumulate.crop_radius = f32::INFINITY;
-            let labelled = cloud.labels.is_some();
-            for tile in tile_submaps(&cloud.xyz, cfg.accumulate.submap) {
-                let (sub, offset) = tile_cloud(&cloud, &tile, cfg.accumulate.submap);
-                let pick = |v: &[u16]| -> Vec<u16> { tile.points.iter().map(|&i| v[i as usize]).collect() };
-                let (c, s) = (pick(&classes), pick(&sparse));
-                let local = LocalMap {
-                    cloud: &sub,
-                    classes: labelled.then_some(&c[..]),
-                    sparse: labelled.then_some(&s[..]),
-                    center_points: sub.len(),
-                };
-                let name = format!("{}/{}", unit.id, tile.id());
-                let prepared = prepare(&local, &tile_cfg, &name)?;
-                let rel = format!("{name}.safetensors");
-                write_entry(&out.join(&rel), &prepared, Some(&tile.points), cfg, meta(sub.len(), &prepared, offset))?;
-                rec.files.push(rel);
-                rec.voxels += prepared.len();
-            }
-            rec.points = cloud.len();
-        }
+    let prepared = prepare_unit(unit, dataset, cfg, schema, true)?;
+    let mut rec = EntryRecord { files: Vec::new(), sources: stamps.to_vec(), points: prepared.points_read, voxels: 0 };
+    for part in &prepared.parts {
+        let rel = format!("{}.safetensors", part.scan.name);
+        write_entry(
+            &out.join(&rel),
+            &part.scan,
+            part.point_index.as_deref(),
+            cfg,
+            meta(part.points, &part.scan, part.offset),
+        )?;
+        rec.files.push(rel);
+        rec.voxels += part.scan.len();
+    }
+    if cfg.sparse.export
+        && let Some((raw, sparse)) = &prepared.annotation
+    {
+        let rel = export_path(dataset, &unit.id);
+        write_sparse_file(&out.join(&rel), raw, sparse)?;
+        rec.files.push(rel);
     }
     Ok(rec)
 }

@@ -123,6 +123,28 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<()> {
     }
 }
 
+/// Writes predicted raw labels of `cloud`'s points in the format `path`'s extension names,
+/// atomically: `.label` / `.labels` the labels alone; `.las` / `.laz` the points with the labels as
+/// classification (the input's other LAS fields are not carried); `.ply` the points with a `label`
+/// property and the schema's colour of each label.
+pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema: &crate::LabelSchema) -> Result<()> {
+    if labels.len() != cloud.len() {
+        return Err(Error::labels(path, format!("{} labels for {} points", labels.len(), cloud.len())));
+    }
+    match Format::detect(path)? {
+        Format::KittiLabel | Format::Semantic3dLabels => write_labels(path, labels),
+        Format::Las { .. } | Format::Ply => {
+            let mut out = cloud.clone();
+            out.labels = Some(labels.to_vec());
+            if Format::detect(path)? == Format::Ply {
+                out.rgb = Some(labels.iter().map(|&l| schema.raw_rgb(l)).collect());
+            }
+            write_cloud(path, &out)
+        }
+        other => Err(Error::format(path, format!("predictions are not written as {}", other.name()))),
+    }
+}
+
 /// Writes labels to a `.label` (uint32) or Semantic3D `.labels` (text) file, atomically.
 pub fn write_labels(path: &Path, labels: &[u32]) -> Result<()> {
     match Format::detect(path)? {

@@ -18,6 +18,6 @@ pub mod transform;
 pub use atomic::write_atomic;
 pub use cloud::{PointCloud, instance_id, pack_label, semantic_id};
 pub use error::{Error, Result};
-pub use format::{Format, read_cloud, read_labels, write_cloud, write_labels};
+pub use format::{Format, read_cloud, read_labels, write_cloud, write_labels, write_prediction};
 pub use schema::LabelSchema;
 pub use transform::Transform;

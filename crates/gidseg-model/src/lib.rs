@@ -14,6 +14,7 @@ pub mod loss;
 pub mod network;
 pub mod optim;
 pub mod params;
+pub mod predict;
 pub mod run;
 mod simd;
 pub mod step;

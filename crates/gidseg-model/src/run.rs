@@ -10,6 +10,8 @@ use std::path::Path;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SplitConfig {
+    /// Entry names (`00/000004`, or a file stem) to train on; empty: every entry not validating.
+    pub train: Vec<String>,
     /// Entry names (`00/000004`, or a file stem) held out for validation.
     pub val: Vec<String>,
     /// Where `val` is empty: every `val_every`-th entry (in name order) validates; 0 = none.
@@ -18,7 +20,7 @@ pub struct SplitConfig {
 
 impl Default for SplitConfig {
     fn default() -> Self {
-        SplitConfig { val: Vec::new(), val_every: 5 }
+        SplitConfig { train: Vec::new(), val: Vec::new(), val_every: 5 }
     }
 }
 

@@ -5,6 +5,8 @@ use crate::network::{DISCRIMINATOR_PREFIX, GidSegNet, NetInput, identity_noise};
 use crate::optim::{Adam, AdamConfig};
 use crate::params::Params;
 use candle_core::Result;
+use candle_core::backprop::GradStore;
+use gidseg_io::schema::IGNORE;
 use rand_chacha::ChaCha8Rng;
 
 /// The scalar losses of one step (NaN where a term is absent).
@@ -43,32 +45,156 @@ impl Trainer {
         lr: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<Option<StepLosses>> {
-        let out = self.net.forward(input, Some(rng))?;
-        let Some(seg) = segmentation_loss(&out.logits, targets, class_weights)? else { return Ok(None) };
-        let mut losses = StepLosses { seg: scalar(&seg)?, adv: f64::NAN, dis: f64::NAN, total: 0.0 };
-        let mut total = seg;
-        let delta = match (&out.f_pid, &out.f_pid_hat) {
-            (Some(f), Some(f_hat)) => Some((f - f_hat)?),
-            _ => None,
+        self.step_parallel(&[(input, targets)], class_weights, lr, std::slice::from_mut(rng), &[])
+    }
+
+    /// One step on a batch split into `parts` (each a NetInput and its targets): as many parts at
+    /// once as there are `pools`, each on its own single-thread pool (data parallelism: candle's ops
+    /// scale poorly over two cores at these sizes, whole samples side by side do); with no pools,
+    /// part after part on the calling thread. The result does not depend on the number of pools.
+    /// Each part's losses are scaled so that the summed gradients equal those of the whole batch:
+    /// L_seg by the part's share of the batch's annotation weight, L_adv and L_dis by its share of
+    /// the points. `rngs[i]` drives part i's dropout and noise.
+    pub fn step_parallel(
+        &mut self,
+        parts: &[(&NetInput, &[u16])],
+        class_weights: Option<&[f32]>,
+        lr: f64,
+        rngs: &mut [ChaCha8Rng],
+        pools: &[rayon::ThreadPool],
+    ) -> Result<Option<StepLosses>> {
+        assert_eq!(parts.len(), rngs.len(), "one rng a part");
+        let weight = |t: &[u16]| -> f64 {
+            t.iter().filter(|&&c| c != IGNORE).map(|&c| class_weights.map_or(1.0, |w| w[c as usize] as f64)).sum()
         };
-        if let Some(delta) = &delta {
-            // D's parameters receive gradients here too, but only opt_net steps on this graph.
-            let adv = adversarial_loss(&self.net.discriminate(delta)?)?;
-            losses.adv = scalar(&adv)?;
-            total = (total + (adv * self.lambda_adv)?)?;
+        let total_weight: f64 = parts.iter().map(|(_, t)| weight(t)).sum();
+        if total_weight <= 0.0 {
+            return Ok(None);
         }
-        losses.total = scalar(&total)?;
-        let grads = total.backward()?;
-        self.opt_net.step(&grads, lr)?;
-        if let (Some(delta), Some(opt_disc)) = (delta, self.opt_disc.as_mut()) {
-            let fake = delta.detach();
-            let real = identity_noise(&fake, self.net.config.noise_sigma, rng)?;
-            let dis = discriminator_loss(&self.net.discriminate(&real)?, &self.net.discriminate(&fake)?)?;
-            losses.dis = scalar(&dis)?;
-            opt_disc.step(&dis.backward()?, lr)?;
+        let total_points: usize = parts.iter().map(|(_, t)| t.len()).sum();
+        let (net, lambda) = (&self.net, self.lambda_adv);
+        let with_disc = self.opt_disc.is_some();
+        let run = |(input, targets): &(&NetInput, &[u16]), rng: &mut ChaCha8Rng| {
+            let seg_share = weight(targets) / total_weight;
+            let point_share = targets.len() as f64 / total_points as f64;
+            part_step(net, input, targets, class_weights, seg_share, point_share, lambda, with_disc, rng)
+        };
+        let mut results: Vec<Result<PartResult>> = Vec::with_capacity(parts.len());
+        if pools.is_empty() {
+            results.extend(parts.iter().zip(rngs.iter_mut()).map(|(p, rng)| run(p, rng)));
+        } else {
+            for (wave, wave_rngs) in parts.chunks(pools.len()).zip(rngs.chunks_mut(pools.len())) {
+                std::thread::scope(|scope| {
+                    let handles: Vec<_> = wave
+                        .iter()
+                        .zip(wave_rngs.iter_mut())
+                        .zip(pools)
+                        .map(|((p, rng), pool)| scope.spawn(|| pool.install(|| run(p, rng))))
+                        .collect();
+                    results.extend(handles.into_iter().map(|h| h.join().expect("a training worker panicked")));
+                });
+            }
+        }
+        let mut losses = StepLosses { seg: 0.0, adv: f64::NAN, dis: f64::NAN, total: 0.0 };
+        let (mut net_grads, mut disc_grads) = (None::<GradStore>, None::<GradStore>);
+        for r in results {
+            let r = r?;
+            losses.seg += r.seg;
+            losses.total += r.total;
+            if let Some(a) = r.adv {
+                losses.adv = if losses.adv.is_nan() { a } else { losses.adv + a };
+            }
+            if let Some(d) = r.dis {
+                losses.dis = if losses.dis.is_nan() { d } else { losses.dis + d };
+            }
+            merge(&mut net_grads, r.net_grads)?;
+            if let Some(g) = r.disc_grads {
+                merge(&mut disc_grads, g)?;
+            }
+        }
+        if let Some(g) = &net_grads {
+            self.opt_net.step(g, lr)?;
+        }
+        if let (Some(g), Some(opt)) = (&disc_grads, self.opt_disc.as_mut()) {
+            opt.step(g, lr)?;
         }
         Ok(Some(losses))
     }
+}
+
+/// Single-thread pools for [`Trainer::step_parallel`]: one a sample of a batch, at most one a thread
+/// of the current pool; none where that is one (then parts run one after another).
+pub fn worker_pools(batch: usize) -> std::result::Result<Vec<rayon::ThreadPool>, rayon::ThreadPoolBuildError> {
+    let workers = rayon::current_num_threads().min(batch);
+    if workers < 2 {
+        return Ok(Vec::new());
+    }
+    (0..workers).map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build()).collect()
+}
+
+/// What one part of a parallel step computed.
+struct PartResult {
+    seg: f64,
+    adv: Option<f64>,
+    dis: Option<f64>,
+    total: f64,
+    net_grads: GradStore,
+    disc_grads: Option<GradStore>,
+}
+
+fn merge(acc: &mut Option<GradStore>, g: GradStore) -> Result<()> {
+    match acc {
+        Some(a) => a.extend(g),
+        None => {
+            *acc = Some(g);
+            Ok(())
+        }
+    }
+}
+
+/// Forward and backward of one part, its losses scaled by its shares of the batch.
+fn part_step(
+    net: &GidSegNet,
+    input: &NetInput,
+    targets: &[u16],
+    class_weights: Option<&[f32]>,
+    seg_share: f64,
+    point_share: f64,
+    lambda_adv: f64,
+    with_disc: bool,
+    rng: &mut ChaCha8Rng,
+) -> Result<PartResult> {
+    let out = net.forward(input, Some(rng))?;
+    let seg = segmentation_loss(&out.logits, targets, class_weights)?;
+    let mut total = match &seg {
+        Some(s) => (s * seg_share)?,
+        None => out.logits.zeros_like()?.sum_all()?,
+    };
+    let seg_value = match &seg {
+        Some(s) => scalar(s)? * seg_share,
+        None => 0.0,
+    };
+    let delta = match (&out.f_pid, &out.f_pid_hat) {
+        (Some(f), Some(f_hat)) => Some((f - f_hat)?),
+        _ => None,
+    };
+    let mut adv_value = None;
+    if let Some(delta) = &delta {
+        let adv = (adversarial_loss(&net.discriminate(delta)?)? * point_share)?;
+        adv_value = Some(scalar(&adv)?);
+        total = (total + (adv * lambda_adv)?)?;
+    }
+    let total_value = scalar(&total)?;
+    let net_grads = total.backward()?;
+    let (mut dis_value, mut disc_grads) = (None, None);
+    if let (Some(delta), true) = (delta, with_disc) {
+        let fake = delta.detach();
+        let real = identity_noise(&fake, net.config.noise_sigma, rng)?;
+        let dis = (discriminator_loss(&net.discriminate(&real)?, &net.discriminate(&fake)?)? * point_share)?;
+        dis_value = Some(scalar(&dis)?);
+        disc_grads = Some(dis.backward()?);
+    }
+    Ok(PartResult { seg: seg_value, adv: adv_value, dis: dis_value, total: total_value, net_grads, disc_grads })
 }
 
 #[cfg(test)]
@@ -76,7 +202,7 @@ mod tests {
     use super::*;
     use crate::config::ModelConfig;
     use crate::network::random_input;
-    use candle_core::{DType, Device};
+    use candle_core::{DType, Device, Tensor};
     use rand::SeedableRng;
 
     fn trainer(cfg: &ModelConfig, seed: u64) -> Trainer {
@@ -109,6 +235,61 @@ mod tests {
         let out2 = t2.net.forward(&input, None).unwrap();
         assert!(out2.f_pid_hat.is_none() && !t2.net.has_discriminator());
         assert!(!t2.params.tensors().keys().any(|k| k.starts_with("disc.") || k.starts_with("generator")));
+    }
+
+    #[test]
+    fn a_parallel_step_equals_the_batched_step_on_any_worker_count() {
+        let cfg = ModelConfig {
+            edge_channels: vec![8, 8],
+            recons: vec![16, 8],
+            seg: vec![8],
+            dropout: 0.0,
+            ..Default::default()
+        };
+        let (a, b) = (
+            random_input(1, 64, 64, 16, 7, &Device::Cpu).unwrap(),
+            random_input(1, 64, 64, 16, 8, &Device::Cpu).unwrap(),
+        );
+        // Different annotation counts in the two parts: the L_seg shares must weight them.
+        let ta: Vec<u16> = (0..64).map(|i| if i % 2 == 0 { (i % 3) as u16 } else { IGNORE }).collect();
+        let tb: Vec<u16> = (0..64).map(|i| if i % 5 == 0 { (i % 3) as u16 } else { IGNORE }).collect();
+        let cat = |x: &Tensor, y: &Tensor| Tensor::cat(&[x, y], 0).unwrap();
+        let both = NetInput {
+            batch: 2,
+            points: cat(&a.points, &b.points),
+            pim: Some(cat(a.pim.as_ref().unwrap(), b.pim.as_ref().unwrap())),
+            dist2: Some(cat(a.dist2.as_ref().unwrap(), b.dist2.as_ref().unwrap())),
+        };
+        let weights = [1.0f32, 2.0, 0.5];
+        let net_params = |t: &Trainer| -> Vec<Vec<f32>> {
+            t.params
+                .tensors()
+                .iter()
+                .filter(|(k, _)| !k.starts_with(DISCRIMINATOR_PREFIX))
+                .map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect()
+        };
+        let mut batched = trainer(&cfg, 5);
+        let targets: Vec<u16> = ta.iter().chain(&tb).copied().collect();
+        let lb =
+            batched.step(&both, &targets, Some(&weights), 1e-2, &mut ChaCha8Rng::seed_from_u64(1)).unwrap().unwrap();
+        let parts = [(&a, &ta[..]), (&b, &tb[..])];
+        let pools = [
+            rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap(),
+            rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap(),
+        ];
+        let mut results = Vec::new();
+        for pools in [&pools[..], &[]] {
+            let mut t = trainer(&cfg, 5);
+            let mut rngs = [ChaCha8Rng::seed_from_u64(1), ChaCha8Rng::seed_from_u64(2)];
+            let l = t.step_parallel(&parts, Some(&weights), 1e-2, &mut rngs, pools).unwrap().unwrap();
+            assert!((l.seg - lb.seg).abs() < 1e-5 && (l.adv - lb.adv).abs() < 1e-5, "{l:?} vs batched {lb:?}");
+            results.push(net_params(&t));
+        }
+        assert_eq!(results[0], results[1], "the worker count changed the result");
+        for (p, q) in results[0].iter().zip(net_params(&batched)) {
+            assert!(p.iter().zip(&q).all(|(x, y)| (x - y).abs() < 1e-5), "parallel and batched steps disagree");
+        }
     }
 
     #[test]

@@ -15,8 +15,8 @@ use crate::step::{StepLosses, Trainer};
 use candle_core::{DType, Device, Tensor};
 use gidseg_eval::{ConfusionMatrix, Metrics};
 use gidseg_geom::sample::{sample_uniform, tile_cover};
-use rand::SeedableRng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -47,6 +47,11 @@ pub struct TrainConfig {
     pub lambda_adv: f64,
     /// Weight rare classes by (median count / count)^power of their annotations (0 turns it off).
     pub class_weight_power: f64,
+    /// A class with at most this many annotated voxels in a scan puts all of them into every sample
+    /// drawn from that scan (the rest of the sample uniform, as the paper's): at 5 % labels a scan
+    /// holds a few dozen annotated person voxels, of which a uniform 10 % sample sees two or three.
+    /// 0 = the paper's plain uniform samples.
+    pub rare_class_max: usize,
     pub augment: Augment,
     /// Seed of sampling, augmentation, dropout and initialisation.
     pub seed: u64,
@@ -67,6 +72,7 @@ impl Default for TrainConfig {
             beta2: 0.999,
             lambda_adv: 0.01,
             class_weight_power: 0.5,
+            rare_class_max: 0,
             augment: Augment::default(),
             seed: 0,
             validate_every: 1,
@@ -145,6 +151,8 @@ pub enum TrainError {
     Checkpoint(#[from] checkpoint::CheckpointError),
     #[error(transparent)]
     Io(#[from] gidseg_io::Error),
+    #[error(transparent)]
+    Geom(#[from] gidseg_geom::Error),
     #[error("{0}")]
     Config(String),
 }
@@ -178,14 +186,49 @@ pub fn predict_voxels(
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> candle_core::Result<Vec<u16>> {
+    predict_voxels_in_passes(net, scan, n_v, 1, rng, device)
+}
+
+/// As [`predict_voxels`] with `passes` independent tilings voting together: each voxel is seen in
+/// `passes` different random samples (test-time ensembling), at `passes` times the cost.
+pub fn predict_voxels_in_passes(
+    net: &GidSegNet,
+    scan: &ScanData,
+    n_v: usize,
+    passes: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> candle_core::Result<Vec<u16>> {
     let classes = net.classes;
     let mut votes = vec![0f32; scan.len() * classes];
-    for tile in tile_cover(scan.len(), n_v, rng) {
-        let voxel = voxel_order(tile.voxel);
-        let rows = gather_sample(scan, &voxel, &net.config, None);
+    let tiles: Vec<Vec<u32>> =
+        (0..passes.max(1)).flat_map(|_| tile_cover(scan.len(), n_v, rng)).map(|t| voxel_order(t.voxel)).collect();
+    let probabilities = |voxel: &[u32]| -> candle_core::Result<Vec<Vec<f32>>> {
+        let rows = gather_sample(scan, voxel, &net.config, None);
         let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
-        let prob = candle_nn::ops::softmax(&net.forward(&input, None)?.logits, 1)?.to_vec2::<f32>()?;
-        for (p, &v) in prob.iter().zip(&voxel) {
+        candle_nn::ops::softmax(&net.forward(&input, None)?.logits, 1)?.to_vec2::<f32>()
+    };
+    // Tiles side by side, one a single-thread worker (as training runs samples); votes summed in
+    // tile order, so the result does not depend on the number of workers.
+    let pools = crate::step::worker_pools(tiles.len()).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+    let mut probs: Vec<candle_core::Result<Vec<Vec<f32>>>> = Vec::with_capacity(tiles.len());
+    if pools.is_empty() {
+        probs.extend(tiles.iter().map(|t| probabilities(t)));
+    } else {
+        for wave in tiles.chunks(pools.len()) {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = wave
+                    .iter()
+                    .zip(&pools)
+                    .map(|(t, pool)| scope.spawn(|| pool.install(|| probabilities(t))))
+                    .collect();
+                probs.extend(handles.into_iter().map(|h| h.join().expect("a prediction worker panicked")));
+            });
+        }
+    }
+    for (prob, voxel) in probs.into_iter().zip(&tiles) {
+        let prob = prob?;
+        for (p, &v) in prob.iter().zip(voxel) {
             for (acc, x) in votes[v as usize * classes..(v as usize + 1) * classes].iter_mut().zip(p) {
                 *acc += x;
             }
@@ -212,6 +255,43 @@ pub fn validate(
         cm.add_all(&scan.labels, &pred);
     }
     Ok(cm.metrics(names))
+}
+
+/// The annotated voxels of the classes that have at most `max` of them in `scan` (none for 0).
+pub fn rare_voxels(scan: &ScanData, classes: usize, max: usize) -> Vec<u32> {
+    if max == 0 {
+        return Vec::new();
+    }
+    let mut count = vec![0usize; classes];
+    for &t in &scan.targets {
+        if (t as usize) < classes {
+            count[t as usize] += 1;
+        }
+    }
+    (0..scan.len() as u32)
+        .filter(|&v| {
+            let t = scan.targets[v as usize] as usize;
+            t < classes && count[t] <= max
+        })
+        .collect()
+}
+
+/// A training sample of `n_v` of `n` voxels: every voxel of `rare` (at most a quarter of the
+/// sample) and a uniform draw of the others.
+pub fn training_sample(n: usize, n_v: usize, rare: &[u32], rng: &mut ChaCha8Rng) -> Vec<u32> {
+    let mut voxel = sample_uniform(n, n_v, rng).voxel;
+    if rare.is_empty() {
+        return voxel;
+    }
+    let forced = &rare[..rare.len().min(n_v / 4)];
+    let mut is_forced = vec![false; n];
+    for &v in forced {
+        is_forced[v as usize] = true;
+    }
+    voxel.retain(|&v| !is_forced[v as usize]);
+    voxel.truncate(n_v - forced.len());
+    voxel.extend_from_slice(forced);
+    voxel
 }
 
 fn class_weights(scans: &[ScanData], classes: usize, power: f64) -> Option<Vec<f32>> {
@@ -271,6 +351,9 @@ pub fn train(
     let (net, params) = build_network(mcfg, classes, &setup.gammas, tcfg.seed, &setup.device)?;
     let mut trainer = Trainer::new(net, params, tcfg.adam(), tcfg.lambda_adv)?;
     let weights = class_weights(train_scans, classes, tcfg.class_weight_power);
+    let pools = crate::step::worker_pools(tcfg.batch_size)
+        .map_err(|e| TrainError::Config(format!("cannot start the training workers: {e}")))?;
+    let rare: Vec<Vec<u32>> = train_scans.iter().map(|s| rare_voxels(s, classes, tcfg.rare_class_max)).collect();
     std::fs::create_dir_all(&setup.out).map_err(|e| gidseg_io::Error::io(&setup.out, e))?;
     let last_path = setup.out.join("last.safetensors");
     let best_path = setup.out.join("best.safetensors");
@@ -360,14 +443,26 @@ pub fn train(
                 .iter()
                 .map(|&s| {
                     let scan = &train_scans[s];
-                    let idx = voxel_order(sample_uniform(scan.len(), setup.n_v, &mut rng).voxel);
+                    let idx = voxel_order(training_sample(scan.len(), setup.n_v, &rare[s], &mut rng));
                     gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)))
                 })
                 .collect();
-            let targets: Vec<u16> = samples.iter().flat_map(|s| s.targets.iter().copied()).collect();
-            let input = to_input(&samples, train_scans[0].pim_dim(), train_scans[0].k, &setup.device)?;
             let lr = tcfg.lr_at(step, total_steps);
-            let losses = trainer.step(&input, &targets, weights.as_deref(), lr, &mut rng)?;
+            let losses = if samples.len() == 1 {
+                let input = to_input(&samples, train_scans[0].pim_dim(), train_scans[0].k, &setup.device)?;
+                trainer.step(&input, &samples[0].targets, weights.as_deref(), lr, &mut rng)?
+            } else {
+                // One part a sample, side by side on the worker pools (same result on any count).
+                let inputs = samples
+                    .iter()
+                    .map(|s| {
+                        to_input(std::slice::from_ref(s), train_scans[0].pim_dim(), train_scans[0].k, &setup.device)
+                    })
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                let parts: Vec<_> = inputs.iter().zip(&samples).map(|(i, s)| (i, &s.targets[..])).collect();
+                let mut rngs: Vec<ChaCha8Rng> = parts.iter().map(|_| ChaCha8Rng::seed_from_u64(rng.random())).collect();
+                trainer.step_parallel(&parts, weights.as_deref(), lr, &mut rngs, &pools)?
+            };
             step += 1;
             if let Some(l) = losses {
                 loss_sum += l.total;
@@ -439,7 +534,53 @@ pub fn load_network(
     device: &Device,
 ) -> Result<(GidSegNet, Params, CheckpointInfo), TrainError> {
     let (tensors, info) = checkpoint::load(path, device)?;
-    let (net, params) = build_network(model, info.class_names.len(), &info.gammas, 0, device)?;
-    params.assign(&model_weights(&tensors)).map_err(|m| TrainError::Config(format!("{}: {m}", path.display())))?;
+    let (net, params) = network_from(path, &tensors, &info, model, device)?;
     Ok((net, params, info))
+}
+
+/// The network of a loaded checkpoint (`path` names it in errors).
+pub(crate) fn network_from(
+    path: &Path,
+    tensors: &BTreeMap<String, Tensor>,
+    info: &CheckpointInfo,
+    model: &ModelConfig,
+    device: &Device,
+) -> Result<(GidSegNet, Params), TrainError> {
+    let (net, params) = build_network(model, info.class_names.len(), &info.gammas, 0, device)?;
+    params.assign(&model_weights(tensors)).map_err(|m| TrainError::Config(format!("{}: {m}", path.display())))?;
+    Ok((net, params))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gidseg_io::schema::IGNORE;
+
+    #[test]
+    fn rare_classes_are_in_every_sample() {
+        let mut scan = ScanData { targets: vec![IGNORE; 1000], ..Default::default() };
+        scan.xyz = vec![[0.0; 3]; 1000];
+        for v in 0..300 {
+            scan.targets[v] = 0; // common
+        }
+        for v in [10u32, 400, 777] {
+            scan.targets[v as usize] = 1; // rare
+        }
+        let rare = rare_voxels(&scan, 2, 5);
+        assert_eq!(rare, vec![10, 400, 777]);
+        assert!(rare_voxels(&scan, 2, 0).is_empty());
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..20 {
+            let s = training_sample(1000, 100, &rare, &mut rng);
+            assert_eq!(s.len(), 100);
+            let mut sorted = s.clone();
+            sorted.sort_unstable();
+            sorted.dedup();
+            assert_eq!(sorted.len(), 100, "no voxel twice");
+            assert!(rare.iter().all(|r| s.contains(r)));
+        }
+        // Without rare voxels the sample is the plain uniform one.
+        let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+        assert_eq!(training_sample(1000, 100, &[], &mut a), sample_uniform(1000, 100, &mut b).voxel);
+    }
 }

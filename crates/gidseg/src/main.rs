@@ -2,6 +2,11 @@
 
 mod cmd;
 
+/// mimalloc keeps freed blocks for reuse: glibc hands large buffers back to the kernel on every
+/// free, and each unmapping interrupts the other training worker's core (a TLB shootdown).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -20,6 +25,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole job on simulated data, nothing downloaded: simulate, preprocess, train at 5 %
+    /// labels, predict unseen scans, evaluate (--quick: a two-minute smoke run).
+    Demo(cmd::demo::DemoArgs),
     /// Describe a point-cloud file: format, point count, bounds, intensity, labels.
     Info(cmd::info::InfoArgs),
     /// Write a synthetic labelled LiDAR sequence in the SemanticKITTI layout.
@@ -28,19 +36,33 @@ enum Command {
     Preprocess(cmd::preprocess::PreprocessArgs),
     /// Train GIDSeg on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
     Train(cmd::train::TrainArgs),
+    /// Label every point of scans or clouds with a trained checkpoint, in the input's own format.
+    Predict(cmd::predict::PredictArgs),
+    /// Evaluate predicted labels against ground truth: OA, mAcc, mIoU, per-class IoU, confusion matrix.
+    Eval(cmd::eval::EvalArgs),
     /// Benchmarks on real scans: preprocessing steps, a training step, forward inference.
     Bench(cmd::bench::BenchArgs),
 }
 
 fn main() -> std::process::ExitCode {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // candle's elementwise ops share one global worker pool that admits one caller at a time;
+        // gidseg runs whole samples side by side instead (training batches, prediction tiles),
+        // which that pool would serialise. Its matrix products stay multi-threaded.
+        // SAFETY: the first statement of main, before any other thread exists.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
     let result = match cli.command {
+        Command::Demo(args) => cmd::demo::run(args),
         Command::Info(args) => cmd::info::run(args),
         Command::Simulate(args) => cmd::simulate::run(args),
         Command::Train(args) => cmd::train::run(args),
+        Command::Predict(args) => cmd::predict::run(args),
+        Command::Eval(args) => cmd::eval::run(args),
         Command::Preprocess(args) => cmd::preprocess::run(args),
         Command::Bench(args) => cmd::bench::run(args),
     };

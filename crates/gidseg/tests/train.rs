@@ -39,6 +39,25 @@ fn preprocess_then_train_writes_a_run_folder_and_resumes() {
     let mut resume = args.to_vec();
     resume.push("--resume");
     assert!(gidseg(&resume).status.success());
+    // split.train keeps only the named entries for training; split.val holds its own out.
+    let text = std::fs::read_to_string(config)
+        .unwrap()
+        .replace("[split]\nval_every = 0", "[split]\nval_every = 0\ntrain = [\"00/000000\"]\nval = [\"00/000001\"]");
+    assert!(text.contains("train = ["), "quick.toml's [split] changed");
+    let named = dir.path().join("named.toml");
+    std::fs::write(&named, text).unwrap();
+    let o = gidseg(&[
+        "train",
+        "--config",
+        named.to_str().unwrap(),
+        "--cache",
+        cache.to_str().unwrap(),
+        "--out",
+        dir.path().join("named_run").to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("training on 1 entries") && stderr.contains("validating on 1"), "{stderr}");
     // A cache made with other settings is refused.
     expect_clean_error(
         &["train", "--cache", cache.to_str().unwrap(), "--out", dir.path().join("other").to_str().unwrap()],

@@ -21,6 +21,101 @@ pub enum BenchCommand {
     TrainStep(NetBenchArgs),
     /// Time GIDSeg's forward inference on a real scan.
     Infer(NetBenchArgs),
+    /// Time end-to-end prediction of one scan with a checkpoint: file -> a label for every point.
+    Predict(PredictBenchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct PredictBenchArgs {
+    /// A checkpoint written by `gidseg train`.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The scan (a SemanticKITTI scan is accumulated with its neighbours as the checkpoint's config says).
+    #[arg(long, default_value = "../shared/data/semantickitti/sequences/00/velodyne/000000.bin")]
+    pub scan: PathBuf,
+    /// `single`: one sample of N_v voxels and the broadcast (the paper's protocol); `full`: every voxel.
+    #[arg(long, value_enum, default_value = "single")]
+    pub coverage: super::predict::CoverageArg,
+    /// Crop radius, metres (default: the training's, as `gidseg predict`).
+    #[arg(long)]
+    pub crop_radius: Option<f32>,
+    /// Threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Timed runs after one warm-up.
+    #[arg(long, default_value_t = 10)]
+    pub runs: usize,
+    /// Print one JSON object (`total_ms`, `steps`).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Times `Predictor::predict_unit` on one scan: read + preprocess, network, broadcast (no write).
+fn predict(args: PredictBenchArgs) -> Result<()> {
+    use gidseg_model::predict::Predictor;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
+    let mut predictor = Predictor::load(&args.checkpoint, None, &candle_core::Device::Cpu)?;
+    if let Some(r) = args.crop_radius {
+        predictor.config.preprocess.accumulate.crop_radius = r;
+    }
+    let units = gidseg_geom::cache::units_for_input(&args.scan, None, &predictor.config.preprocess)?;
+    let [(dataset, unit)] = &units[..] else { bail!("{}: expected one scan", args.scan.display()) };
+    let coverage = args.coverage.into();
+    let (mut steps, mut totals): ([Vec<f64>; 3], Vec<f64>) = Default::default();
+    let mut last = None;
+    pool.install(|| -> Result<()> {
+        for run in 0..=args.runs.max(1) {
+            let t = std::time::Instant::now();
+            let p = predictor.predict_unit(unit, *dataset, coverage, 0)?;
+            let total = t.elapsed().as_secs_f64() * 1e3;
+            if run > 0 {
+                for (v, x) in steps.iter_mut().zip([p.times.preprocess_ms, p.times.network_ms, p.times.broadcast_ms]) {
+                    v.push(x);
+                }
+                totals.push(total);
+            }
+            last = Some(p);
+        }
+        Ok(())
+    })?;
+    let p = last.expect("at least one run");
+    let labelled = p.classes.iter().filter(|&&c| c != gidseg_io::schema::IGNORE).count();
+    let names = ["preprocess", "network", "broadcast"];
+    let medians: Vec<f64> = steps.iter_mut().map(|v| gidseg_geom::bench::median(v)).collect();
+    let total = gidseg_geom::bench::median(&mut totals);
+    let threads = pool.current_num_threads();
+    if args.json {
+        let obj = json!({
+            "scan": args.scan.display().to_string(),
+            "coverage": coverage,
+            "threads": threads,
+            "runs": totals.len(),
+            "points": p.cloud.len(),
+            "labelled_points": labelled,
+            "voxels": p.voxels,
+            "predicted_voxels": p.predicted_voxels,
+            "total_ms": total,
+            "steps": names.iter().zip(&medians).map(|(n, v)| (n.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
+        });
+        println!("{obj}");
+        return Ok(());
+    }
+    println!(
+        "{}: {} points ({} labelled), {} global voxels, {} predicted by the network; {threads} threads, \
+         median of {} runs after one warm-up",
+        args.scan.display(),
+        p.cloud.len(),
+        labelled,
+        p.voxels,
+        p.predicted_voxels,
+        totals.len()
+    );
+    println!("| step | ms |\n|---|---:|");
+    for (n, v) in names.iter().zip(&medians) {
+        println!("| {n} | {v:.1} |");
+    }
+    println!("| **total** | **{total:.1}** |");
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -107,6 +202,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         BenchCommand::Preprocess(a) => preprocess(a),
         BenchCommand::TrainStep(a) => network(a, true),
         BenchCommand::Infer(a) => network(a, false),
+        BenchCommand::Predict(a) => predict(a),
     }
 }
 

@@ -1,7 +1,10 @@
 //! One module a subcommand.
 
 pub mod bench;
+pub mod demo;
+pub mod eval;
 pub mod info;
+pub mod predict;
 pub mod preprocess;
 pub mod simulate;
 pub mod train;

@@ -56,12 +56,17 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     let split = &cfg.split;
     for (i, e) in entries.into_iter().enumerate() {
         let unit = e.scan.name.split('#').next().unwrap_or(&e.scan.name).to_string();
+        let named = |names: &[String]| names.iter().any(|v| *v == unit || *v == e.scan.name);
         let is_val = if split.val.is_empty() {
             split.val_every > 0 && i % split.val_every == split.val_every - 1
         } else {
-            split.val.iter().any(|v| *v == unit || *v == e.scan.name)
+            named(&split.val)
         };
-        if is_val { val_set.push(e) } else { train_set.push(e) }
+        if is_val {
+            val_set.push(e)
+        } else if split.train.is_empty() || named(&split.train) {
+            train_set.push(e)
+        }
     }
     if train_set.is_empty() {
         bail!("{}: every entry is in the validation split; nothing to train on", cache.display());
@@ -117,7 +122,9 @@ pub fn run(args: TrainArgs) -> Result<()> {
         Progress::Epoch { epoch, metrics, mean_loss } => {
             let val = metrics
                 .map_or(String::new(), |m| format!(", val mIoU {:.1} % OA {:.1} %", 100.0 * m.miou, 100.0 * m.oa));
-            bar.println(format!("epoch {epoch}: loss {mean_loss:.4}{val}"));
+            let line = format!("epoch {epoch}: loss {mean_loss:.4}{val}");
+            // A hidden bar (no terminal: a log, CI) prints nothing, but the epochs belong in the log.
+            if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
         }
     });
     bar.finish_and_clear();

@@ -1,0 +1,300 @@
+//! `gidseg predict`: label every point of scans or clouds with a trained checkpoint, in the input's
+//! own file convention.
+
+use anyhow::{Context, Result, bail};
+use gidseg_geom::cache::{Dataset, Unit, units_for_input};
+use gidseg_model::predict::{Coverage, Predictor, StepTimes};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::{Instant, SystemTime};
+
+/// Output formats of `predict`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutFormat {
+    /// SemanticKITTI `.label` (uint32 raw ids through learning_map_inv).
+    Label,
+    /// Semantic3D `.labels` (one raw id a line).
+    Labels,
+    /// LAS with the prediction as classification.
+    Las,
+    /// Binary PLY with a `label` property, coloured by class.
+    Ply,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CoverageArg {
+    /// Samples covering every global voxel (more accurate).
+    Full,
+    /// One sample of N_v voxels, then the broadcast (the paper's protocol).
+    Single,
+}
+
+impl From<CoverageArg> for Coverage {
+    fn from(c: CoverageArg) -> Coverage {
+        match c {
+            CoverageArg::Full => Coverage::Full,
+            CoverageArg::Single => Coverage::Single,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+pub struct PredictArgs {
+    /// A checkpoint written by `gidseg train` (RUN/best.safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// A scan file, a folder of scans or clouds, a LAS / LAZ / PLY / Semantic3D file, or a
+    /// SemanticKITTI root (with --sequences).
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output folder: SemanticKITTI scans go to OUT/sequences/NN/predictions/, other files to OUT/.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Output format (default: the input's own: label for scans, labels for Semantic3D, las for
+    /// LAS/LAZ, ply for PLY).
+    #[arg(long, value_enum)]
+    pub format: Option<OutFormat>,
+    /// Which voxels the network predicts.
+    #[arg(long, value_enum, default_value = "full")]
+    pub coverage: CoverageArg,
+    /// SemanticKITTI sequences of a dataset root, comma-separated (default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub sequences: Option<Vec<String>>,
+    /// Label schema (name or YAML file) when the checkpoint's config names none.
+    #[arg(long)]
+    pub schema: Option<String>,
+    /// Redo scans whose prediction exists and is newer than the checkpoint and the sources.
+    #[arg(long)]
+    pub force: bool,
+    /// Crop radius of prediction, metres (default: the training's `accumulate.crop_radius`, beyond
+    /// which points take the nearest predicted voxel's class); `inf` sends every point through the
+    /// network.
+    #[arg(long)]
+    pub crop_radius: Option<f32>,
+    /// With `--coverage full`: independent tilings that vote on every voxel (each voxel is seen in
+    /// that many random samples; the network's time grows by as much).
+    #[arg(long, default_value_t = 1)]
+    pub passes: usize,
+    /// Seed of the prediction samples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One scan's line of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScanReport {
+    pub id: String,
+    pub output: PathBuf,
+    pub skipped: bool,
+    pub points: usize,
+    pub voxels: usize,
+    pub predicted_voxels: usize,
+    pub beyond_radius: usize,
+    #[serde(flatten)]
+    pub times: StepTimes,
+    pub write_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PredictReport {
+    pub checkpoint: PathBuf,
+    pub coverage: Coverage,
+    pub scans: Vec<ScanReport>,
+    pub predicted: usize,
+    pub skipped: usize,
+    pub points: usize,
+    pub seconds: f64,
+    /// Medians over the predicted scans, milliseconds.
+    pub median_ms: StepMedians,
+}
+
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct StepMedians {
+    pub preprocess: f64,
+    pub network: f64,
+    pub broadcast: f64,
+    pub write: f64,
+    pub total: f64,
+}
+
+fn extension(format: OutFormat, unit: &Unit) -> &'static str {
+    match format {
+        OutFormat::Label => "label",
+        OutFormat::Labels => "labels",
+        OutFormat::Las if unit.cloud_path().extension().is_some_and(|e| e.eq_ignore_ascii_case("laz")) => "laz",
+        OutFormat::Las => "las",
+        OutFormat::Ply => "ply",
+    }
+}
+
+fn default_format(dataset: Dataset) -> OutFormat {
+    match dataset {
+        Dataset::SemanticKitti => OutFormat::Label,
+        Dataset::Semantic3d => OutFormat::Labels,
+        Dataset::Las => OutFormat::Las,
+        Dataset::Ply => OutFormat::Ply,
+    }
+}
+
+/// Where a unit's prediction goes under `out`.
+pub fn output_path(out: &Path, unit: &Unit, ext: &str) -> PathBuf {
+    match unit.sequence_scan() {
+        Some((seq, name)) => out.join("sequences").join(&seq.id).join("predictions").join(format!("{name}.{ext}")),
+        None => out.join(format!("{}.{ext}", unit.id)),
+    }
+}
+
+fn mtime(p: &Path) -> Option<SystemTime> {
+    std::fs::metadata(p).and_then(|m| m.modified()).ok()
+}
+
+/// A prediction is current when it is newer than the checkpoint and every source.
+fn is_current(output: &Path, checkpoint: &Path, unit: &Unit) -> bool {
+    let Some(t) = mtime(output) else { return false };
+    std::iter::once(checkpoint)
+        .chain(unit.sources.iter().map(|p| p.as_path()))
+        .all(|s| mtime(s).is_some_and(|m| m <= t))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    gidseg_geom::bench::median(&mut v)
+}
+
+/// Predicts every unit of `args.input`; returns the report (also written to OUT/predict_report.json).
+pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
+    let start = Instant::now();
+    let device = candle_core::Device::Cpu;
+    let mut predictor = Predictor::load(&args.checkpoint, args.schema.as_deref(), &device)?;
+    predictor.passes = args.passes;
+    if let Some(r) = args.crop_radius {
+        predictor.config.preprocess.accumulate.crop_radius = r;
+    }
+    let units = units_for_input(&args.input, args.sequences.as_deref(), &predictor.config.preprocess)?;
+    if units.is_empty() {
+        bail!("{}: nothing to predict", args.input.display());
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(units.len() as u64) };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} scans, {per_sec}, ETA {eta} {msg}",
+        )
+        .expect("a valid template"),
+    );
+    let coverage: Coverage = args.coverage.into();
+    let mut scans = Vec::with_capacity(units.len());
+    for (dataset, unit) in &units {
+        let format = args.format.unwrap_or_else(|| default_format(*dataset));
+        let output = output_path(&args.out, unit, extension(format, unit));
+        bar.set_message(unit.id.clone());
+        if !args.force && is_current(&output, &args.checkpoint, unit) {
+            scans.push(ScanReport {
+                id: unit.id.clone(),
+                output,
+                skipped: true,
+                points: 0,
+                voxels: 0,
+                predicted_voxels: 0,
+                beyond_radius: 0,
+                times: StepTimes::default(),
+                write_ms: 0.0,
+                total_ms: 0.0,
+            });
+            bar.inc(1);
+            continue;
+        }
+        let pred = predictor
+            .predict_unit(unit, *dataset, coverage, args.seed)
+            .with_context(|| format!("predicting {}", unit.cloud_path().display()))?;
+        let t = Instant::now();
+        let raw = predictor.raw_labels(&pred.classes);
+        if let Some(dir) = output.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
+        let write_ms = t.elapsed().as_secs_f64() * 1e3;
+        let times = pred.times;
+        scans.push(ScanReport {
+            id: pred.id,
+            output,
+            skipped: false,
+            points: pred.cloud.len(),
+            voxels: pred.voxels,
+            predicted_voxels: pred.predicted_voxels,
+            beyond_radius: pred.beyond_radius,
+            times,
+            write_ms,
+            total_ms: times.preprocess_ms + times.network_ms + times.broadcast_ms + write_ms,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let done: Vec<&ScanReport> = scans.iter().filter(|s| !s.skipped).collect();
+    let med = |f: fn(&ScanReport) -> f64| median(done.iter().map(|s| f(s)).collect());
+    let report = PredictReport {
+        checkpoint: args.checkpoint.clone(),
+        coverage,
+        predicted: done.len(),
+        skipped: scans.len() - done.len(),
+        points: done.iter().map(|s| s.points).sum(),
+        seconds: start.elapsed().as_secs_f64(),
+        median_ms: if done.is_empty() {
+            StepMedians::default()
+        } else {
+            StepMedians {
+                preprocess: med(|s| s.times.preprocess_ms),
+                network: med(|s| s.times.network_ms),
+                broadcast: med(|s| s.times.broadcast_ms),
+                write: med(|s| s.write_ms),
+                total: med(|s| s.total_ms),
+            }
+        },
+        scans,
+    };
+    let path = args.out.join("predict_report.json");
+    let json = serde_json::to_vec_pretty(&report)?;
+    gidseg_io::write_atomic(&path, |w| std::io::Write::write_all(w, &json))?;
+    Ok(report)
+}
+
+pub fn run(args: PredictArgs) -> Result<()> {
+    if let Some(t) = args.threads {
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global().ok();
+    }
+    let report = predict(&args, args.json)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let m = &report.median_ms;
+    println!(
+        "predicted {} scans ({} points), skipped {} already current, in {:.1} s; outputs in {}",
+        report.predicted,
+        report.points,
+        report.skipped,
+        report.seconds,
+        args.out.display()
+    );
+    if report.predicted > 0 {
+        println!("| step | median ms a scan |\n|---|---:|");
+        for (name, v) in [
+            ("preprocess", m.preprocess),
+            ("network", m.network),
+            ("broadcast", m.broadcast),
+            ("write", m.write),
+            ("total", m.total),
+        ] {
+            println!("| {name} | {v:.1} |");
+        }
+    }
+    println!("report: {}", args.out.join("predict_report.json").display());
+    Ok(())
+}

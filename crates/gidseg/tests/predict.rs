@@ -1,0 +1,150 @@
+//! `gidseg predict` with a checkpoint trained on the real fixture: every output format, skip and
+//! redo, LAS input, the broadcast labelling every point, `bench predict`, clean errors.
+
+mod common;
+use common::*;
+use std::collections::BTreeSet;
+use std::path::Path;
+
+/// Trains the quick config on the real sequence into `dir/run`; returns the best checkpoint.
+fn train_quick(data: &Path, dir: &Path) -> std::path::PathBuf {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/quick.toml");
+    let cache = dir.join("cache");
+    let run = dir.join("run");
+    let root = data.join("semantickitti");
+    for args in [
+        vec!["preprocess", "--dataset", "semantic-kitti", "--root", root.to_str().unwrap(), "--config", config],
+        vec!["train", "--config", config, "--cache", cache.to_str().unwrap()],
+    ] {
+        let mut a = args.clone();
+        a.extend(["--out", if a[0] == "train" { run.to_str().unwrap() } else { cache.to_str().unwrap() }]);
+        let out = gidseg(&a);
+        assert!(out.status.success(), "{a:?}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    run.join("best.safetensors")
+}
+
+/// The raw ids semantic-kitti-6 writes its six classes as (learning_map_inv).
+fn six_class_raw_ids() -> BTreeSet<u32> {
+    [40, 50, 10, 70, 30, 80].into_iter().collect()
+}
+
+#[test]
+fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
+    let Some(data) = fixtures() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = train_quick(&data, dir.path());
+    let ckpt = ckpt.to_str().unwrap();
+    let scan = data.join("semantickitti/sequences/00/velodyne/000002.bin");
+    let out = dir.path().join("pred");
+    let base = ["predict", "--checkpoint", ckpt, "--input", scan.to_str().unwrap(), "--out", out.to_str().unwrap()];
+
+    // SemanticKITTI convention: OUT/sequences/00/predictions/000002.label, raw ids, every point labelled.
+    let report = gidseg_json(&[&base[..], &["--json"]].concat());
+    assert_eq!((report["predicted"].as_u64(), report["skipped"].as_u64()), (Some(1), Some(0)));
+    let label_path = out.join("sequences/00/predictions/000002.label");
+    let labels = gidseg_io::kitti::read_label_file(&label_path).unwrap();
+    assert_eq!(labels.len(), 124478);
+    let ids: BTreeSet<u32> = labels.iter().copied().collect();
+    assert!(ids.is_subset(&six_class_raw_ids()), "unexpected raw ids {ids:?}");
+    assert!(ids.len() >= 2, "even a briefly trained network predicts more than one class, got {ids:?}");
+    assert!(out.join("predict_report.json").is_file());
+
+    // A rerun skips the current prediction; --force redoes it, with the same seed the same labels.
+    let again = gidseg_json(&[&base[..], &["--json"]].concat());
+    assert_eq!((again["predicted"].as_u64(), again["skipped"].as_u64()), (Some(0), Some(1)));
+    let forced = gidseg_json(&[&base[..], &["--json", "--force"]].concat());
+    assert_eq!(forced["predicted"].as_u64(), Some(1));
+    assert_eq!(gidseg_io::kitti::read_label_file(&label_path).unwrap(), labels);
+
+    // The other formats carry the same labels: Semantic3D .labels, LAS classification, PLY property + colour.
+    for (format, ext) in [("labels", "labels"), ("las", "las"), ("ply", "ply")] {
+        let o = gidseg(&[&base[..], &["--format", format]].concat());
+        assert!(o.status.success(), "{format}: {}", String::from_utf8_lossy(&o.stderr));
+        let path = out.join(format!("sequences/00/predictions/000002.{ext}"));
+        let got = if ext == "labels" {
+            gidseg_io::read_labels(&path, labels.len()).unwrap()
+        } else {
+            let cloud = gidseg_io::read_cloud(&path).unwrap();
+            assert_eq!(cloud.len(), labels.len(), "{format}");
+            if ext == "ply" {
+                let rgb = cloud.rgb.as_ref().expect("coloured PLY");
+                assert_ne!(rgb[0], [0, 0, 0]);
+            }
+            cloud.labels.expect("labels in the file")
+        };
+        assert_eq!(got, labels, "{format} round trip");
+    }
+
+    // The prediction scores against the real ground truth (the quick model is weak; the acceptance
+    // run in the README trains the paper's network).
+    let eval = gidseg_json(&[
+        "eval",
+        "--pred",
+        label_path.to_str().unwrap(),
+        "--gt",
+        data.join("semantickitti/sequences/00/labels/000002.label").to_str().unwrap(),
+        "--schema",
+        "semantic-kitti-6",
+        "--json",
+    ]);
+    let oa = eval["oa"].as_f64().unwrap();
+    assert!(oa > 0.3 && oa <= 1.0, "OA {oa}");
+
+    // A LAS tile in, a LAS tile out with the prediction as classification, every point kept.
+    let las = data.join("las/sample_c.las");
+    let las_out = dir.path().join("las_pred");
+    let o = gidseg(&[
+        "predict",
+        "--checkpoint",
+        ckpt,
+        "--input",
+        las.to_str().unwrap(),
+        "--out",
+        las_out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let tile = gidseg_io::read_cloud(&las_out.join("sample_c.las")).unwrap();
+    let source = gidseg_io::read_cloud(&las).unwrap();
+    assert_eq!(tile.len(), 14408);
+    assert!((tile.position(100)[0] - source.position(100)[0]).abs() < 0.01, "coordinates kept");
+    assert!(tile.labels.unwrap().iter().all(|l| six_class_raw_ids().contains(l)));
+
+    // End-to-end timing on the real scan.
+    let bench = gidseg_json(&[
+        "bench",
+        "predict",
+        "--checkpoint",
+        ckpt,
+        "--scan",
+        scan.to_str().unwrap(),
+        "--runs",
+        "1",
+        "--json",
+    ]);
+    assert!(bench["total_ms"].as_f64().unwrap() > 0.0);
+    assert_eq!(bench["labelled_points"].as_u64(), Some(124478));
+    for step in ["preprocess", "network", "broadcast"] {
+        assert!(bench["steps"][step].as_f64().is_some(), "{step}");
+    }
+
+    // Bad input: a missing input, a corrupt checkpoint.
+    expect_clean_error(
+        &["predict", "--checkpoint", ckpt, "--input", "/nonexistent/x.bin", "--out", out.to_str().unwrap()],
+        "/nonexistent/x.bin",
+    );
+    let bad = dir.path().join("bad.safetensors");
+    std::fs::write(&bad, b"not a checkpoint").unwrap();
+    expect_clean_error(
+        &[
+            "predict",
+            "--checkpoint",
+            bad.to_str().unwrap(),
+            "--input",
+            scan.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        "bad.safetensors",
+    );
+}
