@@ -302,16 +302,7 @@ fn match_roots(pred: &Path, gt: &Path, sequences: Option<&[String]>) -> Result<V
     let gt_sequences = gt.join("sequences");
     let ids = match sequences {
         Some(ids) => ids.iter().map(|id| resolve_sequence(&gt_sequences, id)).collect::<Result<Vec<_>, _>>()?,
-        None => {
-            let mut ids: Vec<String> = std::fs::read_dir(&gt_sequences)
-                .map_err(|e| gidseg_io::Error::io(&gt_sequences, e))?
-                .filter_map(|e| e.ok())
-                .filter(|e| e.path().join("labels").is_dir())
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .collect();
-            ids.sort();
-            ids
-        }
+        None => gidseg_io::kitti::sequence_ids(gt, "labels")?,
     };
     if ids.is_empty() {
         return Err(EvalError::input(&gt_sequences, "no sequence with a labels/ folder"));

@@ -200,19 +200,9 @@ fn export_path(dataset: Dataset, id: &str) -> String {
 pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<Unit>> {
     let mut units = Vec::new();
     if dataset == Dataset::SemanticKitti {
-        let seq_dir = root.join("sequences");
         let ids: Vec<String> = match sequences {
             Some(s) => s.to_vec(),
-            None => {
-                let mut v: Vec<String> = std::fs::read_dir(&seq_dir)
-                    .map_err(|e| gidseg_io::Error::io(&seq_dir, e))?
-                    .filter_map(|e| e.ok())
-                    .filter(|e| e.path().join("velodyne").is_dir())
-                    .map(|e| e.file_name().to_string_lossy().into_owned())
-                    .collect();
-                v.sort();
-                v
-            }
+            None => gidseg_io::kitti::sequence_ids(root, "velodyne")?,
         };
         for id in ids {
             let seq = Sequence::new(root, &id);
@@ -285,16 +275,13 @@ impl Unit {
     }
 }
 
-/// `DIR/sequences/NN/velodyne/NAME.bin` -> (DIR, NN): a scan inside a SemanticKITTI layout.
+/// `DIR/sequences/NN/velodyne` -> (DIR, NN): the scan folder of a SemanticKITTI layout.
 fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
     let seq_dir = dir.parent()?;
     let sequences = seq_dir.parent()?;
-    (dir.file_name()? == "velodyne" && sequences.file_name()? == "sequences").then(|| {
-        (
-            sequences.parent().unwrap_or(Path::new("")).to_path_buf(),
-            seq_dir.file_name().unwrap().to_string_lossy().into(),
-        )
-    })
+    let seq = seq_dir.file_name()?.to_string_lossy().into_owned();
+    (dir.file_name()? == "velodyne" && sequences.file_name()? == "sequences")
+        .then(|| (sequences.parent().unwrap_or(Path::new("")).to_path_buf(), seq))
 }
 
 /// The dataset kind a cloud file belongs to, by its format; `None` for label files and unknown ones.
@@ -638,9 +625,9 @@ pub struct PreparedPart {
     pub offset: [f64; 3],
     /// Points the part was made from (the whole local map for a scan, the tile's for a tile).
     pub points: usize,
-    /// The part's own points in its frame: the centre scan's (the local map's first points), or
-    /// the tile's; what prediction labels point by point.
-    pub own_xyz: Vec<[f32; 3]>,
+    /// Tiles only: the tile's points in the tile's frame (a scan part's own points are its unit's
+    /// cloud, see [`PreparedUnit::own_xyz`]).
+    pub tile_xyz: Option<Vec<[f32; 3]>>,
 }
 
 /// A unit made ready for the network: its parts and the cloud its points came from.
@@ -654,6 +641,31 @@ pub struct PreparedUnit {
     pub parts: Vec<PreparedPart>,
     /// The centre scan's (or file's) raw labels and sparse annotation, for `sparse.export`.
     pub annotation: Option<(Vec<u32>, Vec<u16>)>,
+}
+
+impl PreparedUnit {
+    /// The points of `part` in the part's frame, those prediction labels one by one: the centre
+    /// scan's for a scan, the tile's for a tile.
+    pub fn own_xyz<'a>(&'a self, part: &'a PreparedPart) -> &'a [[f32; 3]] {
+        part.tile_xyz.as_deref().unwrap_or(&self.cloud.xyz)
+    }
+}
+
+/// A pose-less unit's cloud with its labels (from `labels` where given) or none (`with_labels`
+/// false), checked for consistency, its non-finite points counted in a warning.
+fn read_unit_cloud(path: &Path, labels: Option<&PathBuf>, with_labels: bool) -> Result<PointCloud> {
+    let mut cloud = gidseg_io::read_cloud(path)?;
+    match (labels, with_labels) {
+        (Some(lp), true) => cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?),
+        (_, false) => cloud.labels = None,
+        (None, true) => {}
+    }
+    cloud.check_consistent().map_err(|m| Error::input(path, m))?;
+    let dropped = cloud.count_non_finite();
+    if dropped > 0 {
+        tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
+    }
+    Ok(cloud)
 }
 
 /// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
@@ -702,20 +714,11 @@ pub fn prepare_unit(
             if let Some(l) = &mut cloud.labels {
                 l.truncate(map.center_points);
             }
-            let part = PreparedPart {
-                scan,
-                point_index: None,
-                offset: [0.0; 3],
-                points: points_read,
-                own_xyz: cloud.xyz.clone(),
-            };
+            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: points_read, tile_xyz: None };
             Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
         }
         UnitKind::LoneScan { path, labels } => {
-            let mut cloud = gidseg_io::read_cloud(path)?;
-            if let (Some(lp), true) = (labels, with_labels) {
-                cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?);
-            }
+            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
             let label_path = labels.clone().unwrap_or_else(|| path.clone());
             let (classes, sparse) =
                 classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
@@ -728,28 +731,11 @@ pub fn prepare_unit(
             };
             let scan = prepare(&local, cfg, &unit.id)?;
             let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse));
-            let part = PreparedPart {
-                scan,
-                point_index: None,
-                offset: [0.0; 3],
-                points: cloud.len(),
-                own_xyz: cloud.xyz.clone(),
-            };
+            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: cloud.len(), tile_xyz: None };
             Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
         }
         UnitKind::File { path, labels } => {
-            let mut cloud = gidseg_io::read_cloud(path)?;
-            if let (Some(lp), true) = (labels, with_labels) {
-                cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?);
-            }
-            if !with_labels {
-                cloud.labels = None;
-            }
-            cloud.check_consistent().map_err(|m| Error::input(path, m))?;
-            let dropped = cloud.count_non_finite();
-            if dropped > 0 {
-                tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
-            }
+            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
             let label_path = labels.clone().unwrap_or_else(|| path.clone());
             let (classes, sparse) =
                 classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
@@ -776,7 +762,7 @@ pub fn prepare_unit(
                     point_index: Some(tile.points),
                     offset,
                     points: sub.len(),
-                    own_xyz: sub.xyz,
+                    tile_xyz: Some(sub.xyz),
                 });
             }
             Ok(PreparedUnit { points_read: cloud.len(), cloud, parts, annotation })

@@ -133,10 +133,10 @@ pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema:
     }
     match Format::detect(path)? {
         Format::KittiLabel | Format::Semantic3dLabels => write_labels(path, labels),
-        Format::Las { .. } | Format::Ply => {
+        format @ (Format::Las { .. } | Format::Ply) => {
             let mut out = cloud.clone();
             out.labels = Some(labels.to_vec());
-            if Format::detect(path)? == Format::Ply {
+            if format == Format::Ply {
                 out.rgb = Some(labels.iter().map(|&l| schema.raw_rgb(l)).collect());
             }
             write_cloud(path, &out)

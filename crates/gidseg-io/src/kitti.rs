@@ -195,6 +195,20 @@ pub fn write_times(path: &Path, times: &[f64]) -> Result<()> {
     })
 }
 
+/// The sequences of a SemanticKITTI root (`ROOT/sequences/NN`) that hold a `folder` (`velodyne`,
+/// `labels`), by name.
+pub fn sequence_ids(root: &Path, folder: &str) -> Result<Vec<String>> {
+    let dir = root.join("sequences");
+    let mut ids: Vec<String> = std::fs::read_dir(&dir)
+        .map_err(|e| Error::io(&dir, e))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join(folder).is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    ids.sort();
+    Ok(ids)
+}
+
 /// One sequence folder of a SemanticKITTI-style dataset: `ROOT/sequences/NN/`.
 #[derive(Debug, Clone)]
 pub struct Sequence {

@@ -64,14 +64,8 @@ pub fn bench_network(
             gather_sample(scan, &idx, &cfg.model, None)
         })
         .collect();
-    let targets: Vec<u16> = samples.iter().flat_map(|s| s.targets.iter().copied()).collect();
     let input = to_input(&samples, scan.pim_dim(), scan.k, &device)?;
-    // Training steps of two or more samples run as training runs them: one sample a worker.
-    let inputs = samples
-        .iter()
-        .map(|s| to_input(std::slice::from_ref(s), scan.pim_dim(), scan.k, &device))
-        .collect::<candle_core::Result<Vec<_>>>()?;
-    let parts: Vec<_> = inputs.iter().zip(&samples).map(|(i, s)| (i, &s.targets[..])).collect();
+    // Training steps run as training runs them (two or more samples: one a worker).
     let pools = crate::step::worker_pools(batch).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let mut times = Vec::with_capacity(runs);
     for r in 0..=runs {
@@ -79,12 +73,8 @@ pub fn bench_network(
             reset_peak_rss();
         }
         let t = Instant::now();
-        if train && batch >= 2 {
-            let mut rngs: Vec<ChaCha8Rng> =
-                (0..batch).map(|i| ChaCha8Rng::seed_from_u64(r as u64 * 64 + i as u64)).collect();
-            trainer.step_parallel(&parts, None, cfg.train.lr, &mut rngs, &pools)?;
-        } else if train {
-            trainer.step(&input, &targets, None, cfg.train.lr, &mut rng)?;
+        if train {
+            trainer.step_samples(&samples, scan.pim_dim(), scan.k, None, cfg.train.lr, &mut rng, &pools, &device)?;
         } else {
             std::hint::black_box(trainer.net.forward(&input, None)?);
         }

@@ -14,7 +14,7 @@ use crate::checkpoint::{self, CheckpointInfo};
 use crate::network::GidSegNet;
 use crate::params::Params;
 use crate::run::RunConfig;
-use crate::train::{TrainError, network_from, predict_voxels_in_passes, voxel_order};
+use crate::train::{TrainError, network_from, predict_voxels_in_passes, sample_logits, voxel_order};
 use candle_core::Device;
 use gidseg_geom::broadcast::VoxelIndex;
 use gidseg_geom::cache::{Dataset, Unit, prepare_unit};
@@ -102,6 +102,13 @@ impl Predictor {
         Ok(Predictor { net, _params: params, info, config, schema, device: device.clone(), passes: 1 })
     }
 
+    /// Predicts with crop radius `r` where given instead of the training's.
+    pub fn set_crop_radius(&mut self, r: Option<f32>) {
+        if let Some(r) = r {
+            self.config.preprocess.accumulate.crop_radius = r;
+        }
+    }
+
     /// Predicted voxels of one prepared scan and their classes (voxel indices ascending).
     pub fn voxel_classes(
         &self,
@@ -121,10 +128,7 @@ impl Predictor {
             Coverage::Single => {
                 let sample = sample_uniform(scan.len(), n_v, rng);
                 let voxel = voxel_order(sample.voxel);
-                let rows = crate::dataset::gather_sample(scan, &voxel, &self.net.config, None);
-                let input =
-                    crate::dataset::to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, &self.device)?;
-                let pred = self.net.forward(&input, None)?.logits.argmax(1)?.to_vec1::<u32>()?;
+                let pred = sample_logits(&self.net, scan, &voxel, &self.device)?.argmax(1)?.to_vec1::<u32>()?;
                 // Drawn with replacement where the scan has fewer voxels than N_v: keep each once.
                 let (mut v, mut c) = (Vec::with_capacity(voxel.len()), Vec::with_capacity(voxel.len()));
                 for (&vx, &p) in voxel.iter().zip(&pred) {
@@ -164,10 +168,10 @@ impl Predictor {
             let points: Vec<[f32; 3]> = vox.iter().map(|&v| part.scan.xyz[v as usize]).collect();
             let index = VoxelIndex::new(&points)?;
             // Non-finite points have no nearest voxel: they stay unlabelled.
-            let finite: Vec<u32> = (0..part.own_xyz.len() as u32)
-                .filter(|&j| part.own_xyz[j as usize].iter().all(|c| c.is_finite()))
-                .collect();
-            let queries: Vec<[f32; 3]> = finite.iter().map(|&j| part.own_xyz[j as usize]).collect();
+            let own = prepared.own_xyz(part);
+            let finite: Vec<u32> =
+                (0..own.len() as u32).filter(|&j| own[j as usize].iter().all(|c| c.is_finite())).collect();
+            let queries: Vec<[f32; 3]> = finite.iter().map(|&j| own[j as usize]).collect();
             let (labels, stats) = index.broadcast(&cls, &queries, cfg.broadcast.radius, cfg.broadcast.fallback);
             beyond_radius += stats.beyond_radius;
             for (&j, &l) in finite.iter().zip(&labels) {

@@ -1,12 +1,14 @@
 //! One optimisation step of GIDSeg: L_seg + lambda_adv * L_adv for the network, then L_dis for D.
 
+use crate::dataset::{SampleRows, to_input};
 use crate::loss::{adversarial_loss, discriminator_loss, scalar, segmentation_loss};
 use crate::network::{DISCRIMINATOR_PREFIX, GidSegNet, NetInput, identity_noise};
 use crate::optim::{Adam, AdamConfig};
 use crate::params::Params;
-use candle_core::Result;
 use candle_core::backprop::GradStore;
+use candle_core::{Device, Result};
 use gidseg_io::schema::IGNORE;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// The scalar losses of one step (NaN where a term is absent).
@@ -48,6 +50,33 @@ impl Trainer {
         self.step_parallel(&[(input, targets)], class_weights, lr, std::slice::from_mut(rng), &[])
     }
 
+    /// One step on training samples: a single one as a batch of its own, driven by `rng`; two or
+    /// more as one part a sample side by side on `pools`, each part on its own stream drawn from
+    /// `rng` (so the result does not depend on the number of pools).
+    pub fn step_samples(
+        &mut self,
+        samples: &[SampleRows],
+        pim_dim: usize,
+        k: usize,
+        class_weights: Option<&[f32]>,
+        lr: f64,
+        rng: &mut ChaCha8Rng,
+        pools: &[rayon::ThreadPool],
+        device: &Device,
+    ) -> Result<Option<StepLosses>> {
+        if let [sample] = samples {
+            let input = to_input(samples, pim_dim, k, device)?;
+            return self.step(&input, &sample.targets, class_weights, lr, rng);
+        }
+        let inputs = samples
+            .iter()
+            .map(|s| to_input(std::slice::from_ref(s), pim_dim, k, device))
+            .collect::<Result<Vec<_>>>()?;
+        let parts: Vec<_> = inputs.iter().zip(samples).map(|(i, s)| (i, &s.targets[..])).collect();
+        let mut rngs: Vec<ChaCha8Rng> = parts.iter().map(|_| ChaCha8Rng::seed_from_u64(rng.random())).collect();
+        self.step_parallel(&parts, class_weights, lr, &mut rngs, pools)
+    }
+
     /// One step on a batch split into `parts` (each a NetInput and its targets): as many parts at
     /// once as there are `pools`, each on its own single-thread pool (data parallelism: candle's ops
     /// scale poorly over two cores at these sizes, whole samples side by side do); with no pools,
@@ -79,22 +108,7 @@ impl Trainer {
             let point_share = targets.len() as f64 / total_points as f64;
             part_step(net, input, targets, class_weights, seg_share, point_share, lambda, with_disc, rng)
         };
-        let mut results: Vec<Result<PartResult>> = Vec::with_capacity(parts.len());
-        if pools.is_empty() {
-            results.extend(parts.iter().zip(rngs.iter_mut()).map(|(p, rng)| run(p, rng)));
-        } else {
-            for (wave, wave_rngs) in parts.chunks(pools.len()).zip(rngs.chunks_mut(pools.len())) {
-                std::thread::scope(|scope| {
-                    let handles: Vec<_> = wave
-                        .iter()
-                        .zip(wave_rngs.iter_mut())
-                        .zip(pools)
-                        .map(|((p, rng), pool)| scope.spawn(|| pool.install(|| run(p, rng))))
-                        .collect();
-                    results.extend(handles.into_iter().map(|h| h.join().expect("a training worker panicked")));
-                });
-            }
-        }
+        let results = side_by_side(pools, parts.iter().zip(rngs.iter_mut()).collect(), |(p, rng)| run(p, rng));
         let mut losses = StepLosses { seg: 0.0, adv: f64::NAN, dis: f64::NAN, total: 0.0 };
         let (mut net_grads, mut disc_grads) = (None::<GradStore>, None::<GradStore>);
         for r in results {
@@ -130,6 +144,26 @@ pub fn worker_pools(batch: usize) -> std::result::Result<Vec<rayon::ThreadPool>,
         return Ok(Vec::new());
     }
     (0..workers).map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build()).collect()
+}
+
+/// `f` of every item, in item order: as many items at once as there are `pools`, each on its own
+/// pool (one wave after another); with no pools, one after another on the calling thread.
+pub fn side_by_side<I: Send, R: Send>(pools: &[rayon::ThreadPool], items: Vec<I>, f: impl Fn(I) -> R + Sync) -> Vec<R> {
+    if pools.is_empty() {
+        return items.into_iter().map(f).collect();
+    }
+    let mut results = Vec::with_capacity(items.len());
+    let mut items = items.into_iter().peekable();
+    while items.peek().is_some() {
+        let wave: Vec<I> = items.by_ref().take(pools.len()).collect();
+        std::thread::scope(|scope| {
+            let f = &f;
+            let handles: Vec<_> =
+                wave.into_iter().zip(pools).map(|(item, pool)| scope.spawn(move || pool.install(|| f(item)))).collect();
+            results.extend(handles.into_iter().map(|h| h.join().expect("a worker panicked")));
+        });
+    }
+    results
 }
 
 /// What one part of a parallel step computed.

@@ -15,8 +15,8 @@ use crate::step::{StepLosses, Trainer};
 use candle_core::{DType, Device, Tensor};
 use gidseg_eval::{ConfusionMatrix, Metrics};
 use gidseg_geom::sample::{sample_uniform, tile_cover};
+use rand::SeedableRng;
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -203,29 +203,13 @@ pub fn predict_voxels_in_passes(
     let mut votes = vec![0f32; scan.len() * classes];
     let tiles: Vec<Vec<u32>> =
         (0..passes.max(1)).flat_map(|_| tile_cover(scan.len(), n_v, rng)).map(|t| voxel_order(t.voxel)).collect();
-    let probabilities = |voxel: &[u32]| -> candle_core::Result<Vec<Vec<f32>>> {
-        let rows = gather_sample(scan, voxel, &net.config, None);
-        let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
-        candle_nn::ops::softmax(&net.forward(&input, None)?.logits, 1)?.to_vec2::<f32>()
+    let probabilities = |voxel: &Vec<u32>| -> candle_core::Result<Vec<Vec<f32>>> {
+        candle_nn::ops::softmax(&sample_logits(net, scan, voxel, device)?, 1)?.to_vec2::<f32>()
     };
     // Tiles side by side, one a single-thread worker (as training runs samples); votes summed in
     // tile order, so the result does not depend on the number of workers.
     let pools = crate::step::worker_pools(tiles.len()).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-    let mut probs: Vec<candle_core::Result<Vec<Vec<f32>>>> = Vec::with_capacity(tiles.len());
-    if pools.is_empty() {
-        probs.extend(tiles.iter().map(|t| probabilities(t)));
-    } else {
-        for wave in tiles.chunks(pools.len()) {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = wave
-                    .iter()
-                    .zip(&pools)
-                    .map(|(t, pool)| scope.spawn(|| pool.install(|| probabilities(t))))
-                    .collect();
-                probs.extend(handles.into_iter().map(|h| h.join().expect("a prediction worker panicked")));
-            });
-        }
-    }
+    let probs = crate::step::side_by_side(&pools, tiles.iter().collect(), probabilities);
     for (prob, voxel) in probs.into_iter().zip(&tiles) {
         let prob = prob?;
         for (p, &v) in prob.iter().zip(voxel) {
@@ -238,6 +222,13 @@ pub fn predict_voxels_in_passes(
         .chunks_exact(classes)
         .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
         .collect())
+}
+
+/// The network's logits `[voxels, classes]` for the sample `voxel` of `scan` (no augmentation).
+pub fn sample_logits(net: &GidSegNet, scan: &ScanData, voxel: &[u32], device: &Device) -> candle_core::Result<Tensor> {
+    let rows = gather_sample(scan, voxel, &net.config, None);
+    let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
+    Ok(net.forward(&input, None)?.logits)
 }
 
 /// Voxel-level validation over `scans`.
@@ -448,21 +439,9 @@ pub fn train(
                 })
                 .collect();
             let lr = tcfg.lr_at(step, total_steps);
-            let losses = if samples.len() == 1 {
-                let input = to_input(&samples, train_scans[0].pim_dim(), train_scans[0].k, &setup.device)?;
-                trainer.step(&input, &samples[0].targets, weights.as_deref(), lr, &mut rng)?
-            } else {
-                // One part a sample, side by side on the worker pools (same result on any count).
-                let inputs = samples
-                    .iter()
-                    .map(|s| {
-                        to_input(std::slice::from_ref(s), train_scans[0].pim_dim(), train_scans[0].k, &setup.device)
-                    })
-                    .collect::<candle_core::Result<Vec<_>>>()?;
-                let parts: Vec<_> = inputs.iter().zip(&samples).map(|(i, s)| (i, &s.targets[..])).collect();
-                let mut rngs: Vec<ChaCha8Rng> = parts.iter().map(|_| ChaCha8Rng::seed_from_u64(rng.random())).collect();
-                trainer.step_parallel(&parts, weights.as_deref(), lr, &mut rngs, &pools)?
-            };
+            let (pim_dim, k) = (train_scans[0].pim_dim(), train_scans[0].k);
+            let losses =
+                trainer.step_samples(&samples, pim_dim, k, weights.as_deref(), lr, &mut rng, &pools, &setup.device)?;
             step += 1;
             if let Some(l) = losses {
                 loss_sum += l.total;

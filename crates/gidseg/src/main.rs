@@ -26,7 +26,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// The whole job on simulated data, nothing downloaded: simulate, preprocess, train at 5 %
-    /// labels, predict unseen scans, evaluate (--quick: a two-minute smoke run).
+    /// labels, predict unseen scans, evaluate (--quick: a smoke run of under a minute).
     Demo(cmd::demo::DemoArgs),
     /// Describe a point-cloud file: format, point count, bounds, intensity, labels.
     Info(cmd::info::InfoArgs),
@@ -40,7 +40,7 @@ enum Command {
     Predict(cmd::predict::PredictArgs),
     /// Evaluate predicted labels against ground truth: OA, mAcc, mIoU, per-class IoU, confusion matrix.
     Eval(cmd::eval::EvalArgs),
-    /// Benchmarks on real scans: preprocessing steps, a training step, forward inference.
+    /// Benchmarks on real scans: preprocessing steps, a training step, forward inference, prediction.
     Bench(cmd::bench::BenchArgs),
 }
 

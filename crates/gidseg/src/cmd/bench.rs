@@ -55,9 +55,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
     use gidseg_model::predict::Predictor;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let mut predictor = Predictor::load(&args.checkpoint, None, &candle_core::Device::Cpu)?;
-    if let Some(r) = args.crop_radius {
-        predictor.config.preprocess.accumulate.crop_radius = r;
-    }
+    predictor.set_crop_radius(args.crop_radius);
     let units = gidseg_geom::cache::units_for_input(&args.scan, None, &predictor.config.preprocess)?;
     let [(dataset, unit)] = &units[..] else { bail!("{}: expected one scan", args.scan.display()) };
     let coverage = args.coverage.into();

@@ -96,9 +96,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let (train_seqs, test_seqs) = (ids(&plan.train), ids(&plan.test));
     let mut seconds = serde_json::Map::new();
     let mut lap = Instant::now();
-    let mut record = |name: &str, lap: &mut Instant| {
+    let mut record = |name: &str| {
         seconds.insert(name.to_string(), json!(lap.elapsed().as_secs_f64()));
-        *lap = Instant::now();
+        lap = Instant::now();
     };
 
     stage(
@@ -113,7 +113,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     for (seq, seed, scans) in plan.train.iter().chain(&plan.test) {
         simulate(&data, seq, *seed, *scans)?;
     }
-    record("simulate", &mut lap);
+    record("simulate");
 
     stage(2, &format!("preprocessing the training streets into {}", cache.display()));
     preprocess::run(preprocess::PreprocessArgs {
@@ -124,7 +124,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         out: cache.clone(),
         jobs: None,
     })?;
-    record("preprocess", &mut lap);
+    record("preprocess");
 
     stage(3, &format!("training GIDSeg at 5 % labels into {}", run_dir.display()));
     train::run(train::TrainArgs {
@@ -134,7 +134,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         resume: run_dir.join("last.safetensors").exists(),
         threads: None,
     })?;
-    record("train", &mut lap);
+    record("train");
 
     stage(4, &format!("predicting the unseen test streets at full resolution into {}", pred_dir.display()));
     let checkpoint = run_dir.join("best.safetensors");
@@ -161,13 +161,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
         prediction.median_ms.total,
         prediction.median_ms.network
     );
-    record("predict", &mut lap);
+    record("predict");
 
     stage(5, "evaluating against the simulated ground truth");
     let schema = LabelSchema::load("semantic-kitti-6")?;
     let pairs = gidseg_eval::files::match_scans(&pred_dir, &data, Some(&test_seqs))?;
     let report = gidseg_eval::files::evaluate_scans(&pairs, &schema)?;
-    record("eval", &mut lap);
+    record("eval");
     let markdown = report.markdown();
     println!("{markdown}");
     let total = started.elapsed().as_secs_f64();

@@ -174,9 +174,7 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     let device = candle_core::Device::Cpu;
     let mut predictor = Predictor::load(&args.checkpoint, args.schema.as_deref(), &device)?;
     predictor.passes = args.passes;
-    if let Some(r) = args.crop_radius {
-        predictor.config.preprocess.accumulate.crop_radius = r;
-    }
+    predictor.set_crop_radius(args.crop_radius);
     let units = units_for_input(&args.input, args.sequences.as_deref(), &predictor.config.preprocess)?;
     if units.is_empty() {
         bail!("{}: nothing to predict", args.input.display());
