@@ -40,6 +40,12 @@ enum Command {
     Predict(cmd::predict::PredictArgs),
     /// Evaluate predicted labels against ground truth: OA, mAcc, mIoU, per-class IoU, confusion matrix.
     Eval(cmd::eval::EvalArgs),
+    /// Draw a scan or cloud: range view or bird's-eye view, coloured by ground truth, prediction and errors.
+    Render(cmd::render::RenderArgs),
+    /// Draw a run's training curves or an evaluation's confusion-matrix heatmap.
+    Plot(cmd::plot::PlotArgs),
+    /// Draw a t-SNE of the network's Seg features of one scan's voxels, coloured by class (Fig. 7).
+    Tsne(cmd::tsne::TsneArgs),
     /// Benchmarks on real scans: preprocessing steps, a training step, forward inference, prediction.
     Bench(cmd::bench::BenchArgs),
 }
@@ -64,6 +70,9 @@ fn main() -> std::process::ExitCode {
         Command::Predict(args) => cmd::predict::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Preprocess(args) => cmd::preprocess::run(args),
+        Command::Render(args) => cmd::render::run(args),
+        Command::Plot(args) => cmd::plot::run(args),
+        Command::Tsne(args) => cmd::tsne::run(args),
         Command::Bench(args) => cmd::bench::run(args),
     };
     match result {

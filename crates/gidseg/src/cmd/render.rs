@@ -1,0 +1,204 @@
+//! `gidseg render`: a picture of one scan or cloud, a range view or a bird's-eye view, coloured by
+//! ground truth, prediction and errors.
+
+use anyhow::{Context, Result, bail};
+use gidseg_io::{Format, LabelSchema};
+use gidseg_viz::project::{BevView, RangeView, View};
+use gidseg_viz::render::{Scene, render};
+use gidseg_viz::{heatmap::thousands, labels};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ViewArg {
+    /// The spherical range view of a spinning LiDAR (SemanticKITTI's projection).
+    Range,
+    /// Top-down, the highest point of each pixel on top.
+    Bev,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct RenderArgs {
+    /// The scan or cloud: a KITTI .bin, a nuScenes .pcd.bin, LAS / LAZ, PLY or Semantic3D .txt.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Ground-truth labels: a .label / .labels file or a labelled cloud (default: the cloud's own
+    /// labels where it carries them, as a LAS classification or a PLY label property).
+    #[arg(long)]
+    pub labels: Option<PathBuf>,
+    /// Predicted labels (raw ids, as `gidseg predict` writes them): a .label / .labels file or a
+    /// labelled cloud. With ground truth too the picture has three panels: ground truth,
+    /// prediction, errors (wrong points red, ignored grey).
+    #[arg(long)]
+    pub pred: Option<PathBuf>,
+    /// Label schema that names and colours the classes: semantic-kitti, semantic-kitti-6,
+    /// semantic3d, asprs, or a schema YAML path (default: from the labels' format, as `info`).
+    #[arg(long)]
+    pub schema: Option<String>,
+    /// The PNG to write (atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Range view or bird's-eye view.
+    #[arg(long, value_enum, default_value = "range")]
+    pub view: ViewArg,
+    /// Range view: beams (rows of the projection).
+    #[arg(long, default_value_t = 64)]
+    pub beams: u32,
+    /// Range view: azimuth steps (columns).
+    #[arg(long, default_value_t = 2048)]
+    pub columns: u32,
+    /// Range view: upper edge of the vertical field of view, degrees.
+    #[arg(long, default_value_t = 3.0, allow_hyphen_values = true)]
+    pub fov_up: f64,
+    /// Range view: lower edge of the vertical field of view, degrees.
+    #[arg(long, default_value_t = -25.0, allow_hyphen_values = true)]
+    pub fov_down: f64,
+    /// Range view: pixels each projection row is drawn high.
+    #[arg(long, default_value_t = 4)]
+    pub row_scale: u32,
+    /// Bird's-eye view: metres from the centre to each side (default: 40 around the sensor of a
+    /// scan, the whole cloud for a tile without the sensor in it).
+    #[arg(long)]
+    pub extent: Option<f64>,
+    /// Bird's-eye view: pixels a side of each panel.
+    #[arg(long, default_value_t = 800)]
+    pub pixels: u32,
+}
+
+impl RenderArgs {
+    /// Arguments for a render of `input` with the defaults of the command line.
+    pub fn new(input: &Path, out: &Path, view: ViewArg) -> RenderArgs {
+        RenderArgs {
+            input: input.to_path_buf(),
+            labels: None,
+            pred: None,
+            schema: None,
+            out: out.to_path_buf(),
+            view,
+            beams: 64,
+            columns: 2048,
+            fov_up: 3.0,
+            fov_down: -25.0,
+            row_scale: 4,
+            extent: None,
+            pixels: 800,
+        }
+    }
+}
+
+/// What a render drew, for the one-line summary.
+pub struct RenderSummary {
+    pub width: u32,
+    pub height: u32,
+    pub points: usize,
+    pub filled: usize,
+    pub grid: (u32, u32),
+    pub panels: Vec<String>,
+    pub classes: Vec<String>,
+}
+
+fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
+    if let Some(s) = &args.schema {
+        return Ok(s.clone());
+    }
+    let from = args.labels.as_deref().or(args.pred.as_deref()).or(own_labels.then_some(args.input.as_path()));
+    Ok(match from {
+        Some(p) => Format::detect(p)?.default_schema().to_string(),
+        None => Format::detect(&args.input)?.default_schema().to_string(),
+    })
+}
+
+fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
+    Ok(match args.view {
+        ViewArg::Range => {
+            if args.beams == 0 || args.columns == 0 || args.beams > 1024 || args.columns > 16384 {
+                bail!("--beams must be 1..1024 and --columns 1..16384, not {} and {}", args.beams, args.columns);
+            }
+            let ordered = args.fov_up.is_finite() && args.fov_down.is_finite() && args.fov_up > args.fov_down;
+            if !ordered || args.fov_up > 90.0 || args.fov_down < -90.0 {
+                bail!(
+                    "--fov-up ({}) must lie above --fov-down ({}), both within +-90 degrees",
+                    args.fov_up,
+                    args.fov_down
+                );
+            }
+            if !(1..=32).contains(&args.row_scale) {
+                bail!("--row-scale must be 1..32, not {}", args.row_scale);
+            }
+            View::Range(RangeView {
+                rows: args.beams,
+                columns: args.columns,
+                fov_up: args.fov_up,
+                fov_down: args.fov_down,
+                row_scale: args.row_scale,
+                column_scale: 1,
+            })
+        }
+        ViewArg::Bev => {
+            if !(16..=8192).contains(&args.pixels) {
+                bail!("--pixels must be 16..8192, not {}", args.pixels);
+            }
+            if let Some(e) = args.extent.filter(|e| !(e.is_finite() && *e > 0.0)) {
+                bail!("--extent must be a positive number of metres, not {e}");
+            }
+            View::Bev(BevView::around(cloud, args.extent, args.pixels))
+        }
+    })
+}
+
+/// Reads the inputs, draws, writes the PNG.
+pub fn render_picture(args: &RenderArgs) -> Result<RenderSummary> {
+    let cloud = gidseg_io::read_cloud(&args.input)?;
+    let own_labels = args.labels.is_none() && cloud.labels.is_some();
+    let schema = LabelSchema::load(&schema_name(args, own_labels)?)?;
+    let truth = match (&args.labels, own_labels) {
+        (Some(path), _) => Some(labels::read_classes(&schema, path, cloud.len())?),
+        (None, true) => Some(labels::classes(&schema, &args.input, cloud.labels.as_deref().unwrap_or_default())?),
+        (None, false) => None,
+    };
+    let pred = match &args.pred {
+        Some(path) => Some(labels::read_classes(&schema, path, cloud.len())?),
+        None => None,
+    };
+    let view = view_of(args, &cloud)?;
+    let name = args.input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let title = if truth.is_some() || pred.is_some() {
+        format!("{name}: {}, schema {}", view.describe(), schema.name)
+    } else {
+        format!("{name}: {}", view.describe())
+    };
+    let scene = Scene { cloud: &cloud, truth: truth.as_deref(), pred: pred.as_deref(), schema: &schema, title };
+    let r = render(&scene, &view).with_context(|| format!("rendering {}", args.input.display()))?;
+    r.canvas.save_png(&args.out)?;
+    Ok(RenderSummary {
+        width: r.canvas.width(),
+        height: r.canvas.height(),
+        points: cloud.len(),
+        filled: r.filled_pixels,
+        grid: view.grid(),
+        panels: r.panels.iter().map(|p| p.title.clone()).collect(),
+        classes: r.classes.iter().map(|&c| schema.classes()[c as usize].name.clone()).collect(),
+    })
+}
+
+pub fn run(args: RenderArgs) -> Result<()> {
+    let s = render_picture(&args)?;
+    let view = match args.view {
+        ViewArg::Range => "range view",
+        ViewArg::Bev => "bird's-eye view",
+    };
+    let total = s.grid.0 as usize * s.grid.1 as usize;
+    println!(
+        "wrote {} ({} x {}): {view} of {} points, {} of {} x {} pixels filled ({:.1} %); panels: {}; classes: {}",
+        args.out.display(),
+        s.width,
+        s.height,
+        thousands(s.points as u64),
+        thousands(s.filled as u64),
+        s.grid.0,
+        s.grid.1,
+        100.0 * s.filled as f64 / total.max(1) as f64,
+        s.panels.join(" | "),
+        if s.classes.is_empty() { "none (coloured by remission)".to_string() } else { s.classes.join(", ") },
+    );
+    Ok(())
+}
