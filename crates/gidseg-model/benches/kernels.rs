@@ -30,16 +30,12 @@ fn bench_knn(c: &mut Criterion) {
 fn bench_network(c: &mut Criterion) {
     use candle_core::{DType, Device};
     use gidseg_model::{
-        config::ModelConfig,
-        network::{GidSegNet, random_input},
-        optim::AdamConfig,
-        params::Params,
-        step::Trainer,
+        config::ModelConfig, model::Network, network::random_input, optim::AdamConfig, params::Params, step::Trainer,
     };
     use rand::SeedableRng;
     let cfg = ModelConfig::default();
     let mut params = Params::new(1, &Device::Cpu, DType::F32);
-    let net = GidSegNet::new(&cfg, 6, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
+    let net = Network::new(&cfg, 6, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
     let adam = AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 };
     let mut trainer = Trainer::new(net, params, adam, 0.1).unwrap();
     let input = random_input(1, 4096, 64, 16, 2, &Device::Cpu).unwrap();

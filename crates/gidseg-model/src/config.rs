@@ -2,12 +2,155 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Which architecture a run trains (the baselines arrive with the experiments issue).
+/// Which architecture a run trains: GIDSeg or one of the paper's point-based baselines, all on the
+/// same input (the 0.2 m voxel points: xyz and intensity), sparse labels, training loop and metrics.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelKind {
     #[default]
     Gidseg,
+    /// DGCNN's segmentation network (EdgeConv layers, a global embedding, its own head); see
+    /// [`DgcnnConfig`]. Reads no PIM features and has no discriminator.
+    Dgcnn,
+    /// PointNet's segmentation network (shared MLPs, T-Nets, a global max-pooled feature).
+    Pointnet,
+    /// PointNet++ with single-scale grouping (farthest-point sampling, ball query, feature propagation).
+    Pointnet2,
+}
+
+impl ModelKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Gidseg => "gidseg",
+            ModelKind::Dgcnn => "dgcnn",
+            ModelKind::Pointnet => "pointnet",
+            ModelKind::Pointnet2 => "pointnet2",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<ModelKind> {
+        [ModelKind::Gidseg, ModelKind::Dgcnn, ModelKind::Pointnet, ModelKind::Pointnet2]
+            .into_iter()
+            .find(|k| k.name() == name)
+    }
+
+    /// The paper's name, for tables.
+    pub fn title(self) -> &'static str {
+        match self {
+            ModelKind::Gidseg => "GIDSeg",
+            ModelKind::Dgcnn => "DGCNN",
+            ModelKind::Pointnet => "PointNet",
+            ModelKind::Pointnet2 => "PointNet++",
+        }
+    }
+}
+
+/// DGCNN (Wang et al. 2019), its semantic-segmentation sizes. Each EdgeConv is one decomposed layer
+/// (the crate's fused kernel) where DGCNN stacks two 1x1 convolutions in its first two; no
+/// BatchNorm, as in our GIDSeg network, so that the comparison is of the architectures.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DgcnnConfig {
+    /// Output channels of the EdgeConv layers (DGCNN: 64, 64, 64; neighbours: `model.knn_m`).
+    pub edge_channels: Vec<usize>,
+    /// Width of the shared layer whose max over the sample is the global feature (DGCNN: 1024).
+    pub embedding: usize,
+    /// Hidden widths of the head on [local, global] (DGCNN: 512, 256).
+    pub head: Vec<usize>,
+    /// Dropout before the head's last layer while training (DGCNN: 0.5).
+    pub dropout: f64,
+    /// Adam's learning rate for this network, in place of `train.lr`: GIDSeg's 0.01, since its
+    /// encoder is GIDSeg's GSM and trains stably there (DGCNN's own Adam rate, 0.001, reached 52.4 %
+    /// against 59.7 % validation mIoU on the quick demo's data in the same 16 epochs).
+    pub lr: f64,
+}
+
+impl Default for DgcnnConfig {
+    fn default() -> Self {
+        DgcnnConfig { edge_channels: vec![64, 64, 64], embedding: 1024, head: vec![512, 256], dropout: 0.5, lr: 1e-2 }
+    }
+}
+
+/// PointNet (Qi et al. 2017), its segmentation sizes, without BatchNorm (as above).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PointNetConfig {
+    /// Shared MLP before the feature transform (PointNet: 64, 64); its last width is the local feature.
+    pub local: Vec<usize>,
+    /// Shared MLP after it, max-pooled into the global feature (PointNet: 64, 128, 1024).
+    pub global: Vec<usize>,
+    /// Hidden widths of the head on [local, global] (PointNet: 512, 256, 128).
+    pub head: Vec<usize>,
+    /// The 3 x 3 input T-Net on xyz and the feature T-Net on the local features (PointNet: both).
+    pub input_transform: bool,
+    pub feature_transform: bool,
+    /// The T-Nets' shared MLP (max-pooled) and fully connected widths (PointNet: 64, 128, 1024 and 512, 256).
+    pub tnet_shared: Vec<usize>,
+    pub tnet_fc: Vec<usize>,
+    /// Weight of the feature transform's orthogonality loss ||I - A A^T||^2 (PointNet: 0.001).
+    pub transform_weight: f64,
+    /// Dropout before the head's last layer while training (PointNet's segmentation net: 0.3).
+    pub dropout: f64,
+    /// Adam's learning rate for this network, in place of `train.lr` (PointNet: 0.001; it diverges
+    /// at GIDSeg's 0.01 without BatchNorm).
+    pub lr: f64,
+}
+
+impl Default for PointNetConfig {
+    fn default() -> Self {
+        PointNetConfig {
+            local: vec![64, 64],
+            global: vec![64, 128, 1024],
+            head: vec![512, 256, 128],
+            input_transform: true,
+            feature_transform: true,
+            tnet_shared: vec![64, 128, 1024],
+            tnet_fc: vec![512, 256],
+            transform_weight: 1e-3,
+            dropout: 0.3,
+            lr: 1e-3,
+        }
+    }
+}
+
+/// PointNet++ with single-scale grouping (Qi et al. 2017), its semantic-segmentation sizes. The
+/// radii are metres on the 0.2 m voxel cloud: PointNet++'s 0.1 .. 0.8 m suit 8,192 points in a
+/// 1.5 m indoor block; 4,096 points over a 60 m street are about ten times sparser.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PointNet2Config {
+    /// Each set-abstraction level keeps this share of the previous level's points (PointNet++:
+    /// 8192 -> 1024 -> 256 -> 64 -> 16, about 1/4 a level).
+    pub sample_ratio: Vec<f64>,
+    /// Ball-query radius of each level, metres.
+    pub radius: Vec<f64>,
+    /// Points grouped a ball (PointNet++: 32); the nearest ones, padded by repeating the farthest.
+    pub nsample: usize,
+    /// Shared MLP of each level (PointNet++: [32,32,64], [64,64,128], [128,128,256], [256,256,512]).
+    pub mlps: Vec<Vec<usize>>,
+    /// Feature-propagation MLPs, coarsest first (PointNet++: [256,256], [256,256], [256,128], [128,128,128]).
+    pub fp: Vec<Vec<usize>>,
+    /// Hidden widths of the head (PointNet++: 128).
+    pub head: Vec<usize>,
+    /// Dropout before the head's last layer while training (PointNet++: 0.5).
+    pub dropout: f64,
+    /// Adam's learning rate for this network, in place of `train.lr` (PointNet++: 0.001).
+    pub lr: f64,
+}
+
+impl Default for PointNet2Config {
+    fn default() -> Self {
+        PointNet2Config {
+            sample_ratio: vec![0.25; 4],
+            radius: vec![1.0, 2.0, 4.0, 8.0],
+            nsample: 32,
+            mlps: vec![vec![32, 32, 64], vec![64, 64, 128], vec![128, 128, 256], vec![256, 256, 512]],
+            fp: vec![vec![256, 256], vec![256, 256], vec![256, 128], vec![128, 128, 128]],
+            head: vec![128],
+            dropout: 0.5,
+            lr: 1e-3,
+        }
+    }
 }
 
 /// How the Point Identity Module gets its RBF widths.
@@ -62,6 +205,10 @@ pub struct ModelConfig {
     /// decomposed EdgeConv exact; it fitted one real scan worse (80 % vs 91 % in the same steps), so
     /// the default is "none".
     pub norm: NormKind,
+    /// Sizes of the baselines (read only when `model` names them).
+    pub dgcnn: DgcnnConfig,
+    pub pointnet: PointNetConfig,
+    pub pointnet2: PointNet2Config,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -91,6 +238,9 @@ impl Default for ModelConfig {
             dropout: 0.3,
             xyz_scale: 10.0,
             norm: NormKind::None,
+            dgcnn: DgcnnConfig::default(),
+            pointnet: PointNetConfig::default(),
+            pointnet2: PointNet2Config::default(),
         }
     }
 }
@@ -99,8 +249,29 @@ impl ModelConfig {
     /// Input channels of the first EdgeConv: x, y, z, intensity.
     pub const INPUT_CHANNELS: usize = 4;
 
+    /// Width of the PIM features the network reads (0 without PIM, and for the baselines).
     pub fn pim_dim(&self) -> usize {
-        if self.pim { self.pim_j * self.pim_k } else { 0 }
+        if self.uses_pim() { self.pim_j * self.pim_k } else { 0 }
+    }
+
+    /// The learning rate a baseline brings (None for GIDSeg, which trains at `train.lr`).
+    pub fn baseline_lr(&self) -> Option<f64> {
+        match self.model {
+            ModelKind::Gidseg => None,
+            ModelKind::Dgcnn => Some(self.dgcnn.lr),
+            ModelKind::Pointnet => Some(self.pointnet.lr),
+            ModelKind::Pointnet2 => Some(self.pointnet2.lr),
+        }
+    }
+
+    /// Whether the network reads point-identity features (only GIDSeg with `pim = true` does).
+    pub fn uses_pim(&self) -> bool {
+        self.model == ModelKind::Gidseg && self.pim
+    }
+
+    /// Whether the network has the point-identity generator and its discriminator.
+    pub fn uses_discriminator(&self) -> bool {
+        self.model == ModelKind::Gidseg && self.discriminator
     }
 
     pub fn gsm_dim(&self) -> usize {
@@ -123,7 +294,67 @@ impl ModelConfig {
         if !(0.0..1.0).contains(&self.dropout) {
             return Err("model.dropout must lie in [0, 1)".into());
         }
-        if self.discriminator && !self.pim {
+        let widths = |name: &str, v: &[usize]| -> Result<(), String> {
+            if v.contains(&0) { Err(format!("model.{name} widths must be non-zero")) } else { Ok(()) }
+        };
+        let rate = |name: &str, p: f64| -> Result<(), String> {
+            if (0.0..1.0).contains(&p) { Ok(()) } else { Err(format!("model.{name} must lie in [0, 1)")) }
+        };
+        match self.model {
+            ModelKind::Gidseg => {}
+            ModelKind::Dgcnn => {
+                let d = &self.dgcnn;
+                if d.edge_channels.is_empty() || d.embedding == 0 {
+                    return Err("model.dgcnn needs EdgeConv layers and a non-zero embedding".into());
+                }
+                widths("dgcnn.edge_channels", &d.edge_channels)?;
+                if d.head.is_empty() {
+                    return Err("model.dgcnn.head needs at least one hidden layer (it reads the global feature)".into());
+                }
+                widths("dgcnn.head", &d.head)?;
+                rate("dgcnn.dropout", d.dropout)?;
+            }
+            ModelKind::Pointnet => {
+                let p = &self.pointnet;
+                if p.local.is_empty() || p.global.is_empty() {
+                    return Err("model.pointnet needs local and global layers".into());
+                }
+                if p.tnet_shared.is_empty() {
+                    return Err("model.pointnet.tnet_shared needs at least one layer".into());
+                }
+                widths("pointnet.tnet_shared", &p.tnet_shared)?;
+                widths("pointnet.tnet_fc", &p.tnet_fc)?;
+                widths("pointnet.local", &p.local)?;
+                widths("pointnet.global", &p.global)?;
+                if p.head.is_empty() {
+                    return Err(
+                        "model.pointnet.head needs at least one hidden layer (it reads the global feature)".into()
+                    );
+                }
+                widths("pointnet.head", &p.head)?;
+                rate("pointnet.dropout", p.dropout)?;
+            }
+            ModelKind::Pointnet2 => {
+                let p = &self.pointnet2;
+                let levels = p.mlps.len();
+                if levels == 0 || p.sample_ratio.len() != levels || p.radius.len() != levels || p.fp.len() != levels {
+                    return Err(format!(
+                        "model.pointnet2: sample_ratio, radius, mlps and fp need one entry a level (mlps has {levels})"
+                    ));
+                }
+                if p.sample_ratio.iter().any(|r| !(r.is_finite() && *r > 0.0 && *r <= 1.0))
+                    || p.radius.iter().any(|r| !(r.is_finite() && *r > 0.0))
+                {
+                    return Err("model.pointnet2: sample_ratio must lie in (0, 1] and radius be positive".into());
+                }
+                if p.nsample == 0 || p.mlps.iter().chain(&p.fp).any(|m| m.is_empty() || m.contains(&0)) {
+                    return Err("model.pointnet2: nsample and every MLP width must be non-zero".into());
+                }
+                widths("pointnet2.head", &p.head)?;
+                rate("pointnet2.dropout", p.dropout)?;
+            }
+        }
+        if self.model == ModelKind::Gidseg && self.discriminator && !self.pim {
             return Err("model.discriminator needs pim = true (it judges the point-identity residual)".into());
         }
         Ok(())

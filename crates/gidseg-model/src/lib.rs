@@ -2,6 +2,7 @@
 //! and its training. The graphs are built outside the autograd graph (plain Rust); the network's
 //! hot op, EdgeConv's gather-max, is a fused custom op with its own backward.
 
+pub mod baselines;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
@@ -11,6 +12,7 @@ pub mod gather_max;
 pub mod graph;
 pub mod knn_graph;
 pub mod loss;
+pub mod model;
 pub mod network;
 pub mod optim;
 pub mod params;

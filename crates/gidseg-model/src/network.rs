@@ -32,6 +32,64 @@ pub struct NetOutput {
     /// F_PID and the generator's F_PID_hat, `[rows, J*K]` (None without PIM or discriminator).
     pub f_pid: Option<Tensor>,
     pub f_pid_hat: Option<Tensor>,
+    /// A weighted regularisation term the network adds to its loss (PointNet's feature-transform
+    /// orthogonality), a scalar; None for the others.
+    pub regularizer: Option<Tensor>,
+}
+
+/// EdgeConv layers on dynamic kNN graphs, each graph rebuilt in its layer's input space, the
+/// layers' outputs returned in order: GIDSeg's GSM, and DGCNN's encoder.
+pub struct EdgeStack {
+    edge: Vec<EdgeConv>,
+    norm: Vec<Option<LayerNorm>>,
+    m: usize,
+}
+
+impl EdgeStack {
+    /// Layers named `{prefix}.edgeconv{l}` (and `{prefix}.norm{l}` with LayerNorm).
+    pub fn new(
+        params: &mut Params,
+        prefix: &str,
+        c_in: usize,
+        channels: &[usize],
+        m: usize,
+        layer_norm: bool,
+        slope: f64,
+    ) -> Result<Self> {
+        let (mut edge, mut norm) = (Vec::new(), Vec::new());
+        let mut c = c_in;
+        for (l, &c_out) in channels.iter().enumerate() {
+            edge.push(EdgeConv::new(params, &format!("{prefix}.edgeconv{l}"), c, c_out, slope)?);
+            norm.push(if layer_norm {
+                Some(LayerNorm::new(params, &format!("{prefix}.norm{l}"), c_out)?)
+            } else {
+                None
+            });
+            c = c_out;
+        }
+        Ok(EdgeStack { edge, norm, m })
+    }
+
+    pub fn forward(&self, points: &Tensor, batch: usize) -> Result<Vec<Tensor>> {
+        let mut x = points.clone();
+        let mut out = Vec::with_capacity(self.edge.len());
+        for (l, (conv, n)) in self.edge.iter().zip(&self.norm).enumerate() {
+            // The first graph joins spatial neighbours (xyz only, as DGCNN): intensity differences
+            // must not outweigh metres. Later graphs live in the learned feature space.
+            let space = if l == 0 { x.narrow(1, 0, 3)? } else { x.clone() };
+            let graph = Graph::knn(&space.detach(), batch, self.m)?;
+            x = norm(n, conv.forward(&x, &graph)?)?;
+            out.push(x.clone());
+        }
+        Ok(out)
+    }
+}
+
+/// Each sample's channel-wise max over its points: `[batch * n, c]` rows in, `[batch, c]` out (the
+/// global feature of PointNet and DGCNN).
+pub fn global_max(x: &Tensor, batch: usize) -> Result<Tensor> {
+    let (rows, c) = x.dims2()?;
+    x.reshape((batch, rows / batch, c))?.max(1)
 }
 
 /// Per-point LayerNorm over channels with a learned scale and shift.
@@ -65,8 +123,7 @@ fn norm(n: &Option<LayerNorm>, x: Tensor) -> Result<Tensor> {
 pub struct GidSegNet {
     pub config: ModelConfig,
     pub classes: usize,
-    edge: Vec<EdgeConv>,
-    edge_norm: Vec<Option<LayerNorm>>,
+    gsm: EdgeStack,
     recons_norm: Vec<Option<LayerNorm>>,
     /// log of the J RBF widths when they are learned.
     log_gamma: Option<Tensor>,
@@ -79,12 +136,12 @@ pub struct GidSegNet {
 /// Parameter-name prefix of the discriminator, which trains on its own optimiser.
 pub const DISCRIMINATOR_PREFIX: &str = "disc.";
 
-fn leaky(x: &Tensor, slope: f64) -> Result<Tensor> {
+pub(crate) fn leaky(x: &Tensor, slope: f64) -> Result<Tensor> {
     candle_nn::ops::leaky_relu(x, slope)
 }
 
 /// Inverted dropout with a mask from the run's seeded stream (candle's own draws are not seeded).
-fn dropout(x: &Tensor, p: f64, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
+pub(crate) fn dropout(x: &Tensor, p: f64, rng: Option<&mut ChaCha8Rng>) -> Result<Tensor> {
     let Some(rng) = rng else { return Ok(x.clone()) };
     if p <= 0.0 {
         return Ok(x.clone());
@@ -102,18 +159,15 @@ impl GidSegNet {
         config.validate().map_err(candle_core::Error::msg)?;
         let slope = config.leaky_slope;
         let layer_norm = config.norm == NormKind::Layer;
-        let mut edge = Vec::new();
-        let mut edge_norm = Vec::new();
-        let mut c_in = ModelConfig::INPUT_CHANNELS;
-        for (l, &c_out) in config.edge_channels.iter().enumerate() {
-            edge.push(EdgeConv::new(params, &format!("gsm.edgeconv{l}"), c_in, c_out, slope)?);
-            edge_norm.push(if layer_norm {
-                Some(LayerNorm::new(params, &format!("gsm.norm{l}"), c_out)?)
-            } else {
-                None
-            });
-            c_in = c_out;
-        }
+        let gsm = EdgeStack::new(
+            params,
+            "gsm",
+            ModelConfig::INPUT_CHANNELS,
+            &config.edge_channels,
+            config.knn_m,
+            layer_norm,
+            slope,
+        )?;
         let log_gamma = if config.pim && config.pim_gamma == GammaMode::Learned {
             if gammas.len() != config.pim_j {
                 candle_core::bail!("{} gammas given for pim_j = {}", gammas.len(), config.pim_j);
@@ -154,18 +208,7 @@ impl GidSegNet {
         } else {
             None
         };
-        Ok(GidSegNet {
-            config: config.clone(),
-            classes,
-            edge,
-            edge_norm,
-            recons_norm,
-            log_gamma,
-            recons,
-            seg,
-            generator,
-            disc,
-        })
+        Ok(GidSegNet { config: config.clone(), classes, gsm, recons_norm, log_gamma, recons, seg, generator, disc })
     }
 
     /// The point-identity descriptor F_PID of the batch.
@@ -190,16 +233,7 @@ impl GidSegNet {
     /// The forward pass; `train_rng` turns dropout on (and draws its masks).
     pub fn forward(&self, input: &NetInput, mut train_rng: Option<&mut ChaCha8Rng>) -> Result<NetOutput> {
         let slope = self.config.leaky_slope;
-        let mut x = input.points.clone();
-        let mut gsm = Vec::with_capacity(self.edge.len());
-        for (l, (conv, n)) in self.edge.iter().zip(&self.edge_norm).enumerate() {
-            // The first graph joins spatial neighbours (xyz only, as DGCNN): intensity differences
-            // must not outweigh metres. Later graphs live in the learned feature space.
-            let space = if l == 0 { x.narrow(1, 0, 3)? } else { x.clone() };
-            let graph = Graph::knn(&space.detach(), input.batch, self.config.knn_m)?;
-            x = norm(n, conv.forward(&x, &graph)?)?;
-            gsm.push(x.clone());
-        }
+        let gsm = self.gsm.forward(&input.points, input.batch)?;
         let f_pid = self.point_identity(input)?;
         let mut parts = gsm;
         if let Some(f) = &f_pid {
@@ -229,7 +263,13 @@ impl GidSegNet {
             Some(g) => Some(candle_nn::ops::sigmoid(&g.forward(&recons)?)?),
             None => None,
         };
-        Ok(NetOutput { logits: s, seg_features, f_pid: if f_pid_hat.is_some() { f_pid } else { None }, f_pid_hat })
+        Ok(NetOutput {
+            logits: s,
+            seg_features,
+            f_pid: if f_pid_hat.is_some() { f_pid } else { None },
+            f_pid_hat,
+            regularizer: None,
+        })
     }
 
     /// D's logit for each row of `delta` (`[rows, J*K]`): high means "looks like the noise".

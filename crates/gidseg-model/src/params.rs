@@ -67,6 +67,16 @@ impl Params {
         Ok(Linear { w, b })
     }
 
+    /// A linear layer with Kaiming-uniform weights for a LeakyReLU of `slope` (variance
+    /// 2 / ((1 + slope^2) in)), bias U(-1/sqrt(in), 1/sqrt(in)): deep stacks without normalisation
+    /// keep their signal, where PyTorch's default shrinks it by about sqrt(6) a layer.
+    pub fn linear_kaiming(&mut self, name: &str, inp: usize, out: usize, slope: f64) -> Result<Linear> {
+        let bound = (6.0 / ((1.0 + slope * slope) * inp as f64)).sqrt();
+        let w = self.uniform(&format!("{name}.weight"), &[out, inp], bound)?;
+        let b = self.uniform(&format!("{name}.bias"), &[out], 1.0 / (inp as f64).sqrt())?;
+        Ok(Linear { w, b: Some(b) })
+    }
+
     pub fn vars(&self) -> impl Iterator<Item = (&String, &Var)> {
         self.vars.iter()
     }

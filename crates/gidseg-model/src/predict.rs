@@ -11,7 +11,7 @@
 //! unlabelled (`"ignore"`, written as raw id 0). Points with a non-finite coordinate stay unlabelled.
 
 use crate::checkpoint::{self, CheckpointInfo};
-use crate::network::GidSegNet;
+use crate::model::Network;
 use crate::params::Params;
 use crate::run::RunConfig;
 use crate::train::{TrainError, network_from, predict_voxels_in_passes, sample_logits, voxel_order};
@@ -66,7 +66,7 @@ pub struct UnitPrediction {
 
 /// A trained network ready to predict, with the configuration and schema it was trained with.
 pub struct Predictor {
-    pub net: GidSegNet,
+    pub net: Network,
     /// Holds the network's variables.
     _params: Params,
     pub info: CheckpointInfo,

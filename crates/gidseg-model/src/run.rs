@@ -47,10 +47,14 @@ impl RunConfig {
         Ok(cfg)
     }
 
-    /// Copies what the network takes from the preprocessing (J, K) into the model section.
+    /// Copies what the network takes from the preprocessing (J, K) into the model section, and a
+    /// baseline's own learning rate (`model.<name>.lr`) into `train.lr`.
     pub fn resolve(&mut self) {
         self.model.pim_j = self.preprocess.pim.kernels;
         self.model.pim_k = self.preprocess.neighbors.k;
+        if let Some(lr) = self.model.baseline_lr() {
+            self.train.lr = lr;
+        }
     }
 
     pub fn validate(&self) -> Result<(), String> {

@@ -2,7 +2,8 @@
 
 use crate::dataset::{SampleRows, to_input};
 use crate::loss::{adversarial_loss, discriminator_loss, scalar, segmentation_loss};
-use crate::network::{DISCRIMINATOR_PREFIX, GidSegNet, NetInput, identity_noise};
+use crate::model::Network;
+use crate::network::{DISCRIMINATOR_PREFIX, NetInput, identity_noise};
 use crate::optim::{Adam, AdamConfig};
 use crate::params::Params;
 use candle_core::backprop::GradStore;
@@ -22,7 +23,7 @@ pub struct StepLosses {
 
 /// A network with its parameters and its two optimisers (the discriminator trains on its own).
 pub struct Trainer {
-    pub net: GidSegNet,
+    pub net: Network,
     pub params: Params,
     pub opt_net: Adam,
     pub opt_disc: Option<Adam>,
@@ -30,7 +31,7 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    pub fn new(net: GidSegNet, params: Params, adam: AdamConfig, lambda_adv: f64) -> Result<Self> {
+    pub fn new(net: Network, params: Params, adam: AdamConfig, lambda_adv: f64) -> Result<Self> {
         let is_disc = |name: &str| name.starts_with(DISCRIMINATOR_PREFIX);
         let opt_net = Adam::new(params.vars_where(|n| !is_disc(n)), adam)?;
         let opt_disc = if net.has_discriminator() { Some(Adam::new(params.vars_where(is_disc), adam)?) } else { None };
@@ -188,7 +189,7 @@ fn merge(acc: &mut Option<GradStore>, g: GradStore) -> Result<()> {
 
 /// Forward and backward of one part, its losses scaled by its shares of the batch.
 fn part_step(
-    net: &GidSegNet,
+    net: &Network,
     input: &NetInput,
     targets: &[u16],
     class_weights: Option<&[f32]>,
@@ -212,6 +213,9 @@ fn part_step(
         (Some(f), Some(f_hat)) => Some((f - f_hat)?),
         _ => None,
     };
+    if let Some(reg) = &out.regularizer {
+        total = (total + (reg * point_share)?)?;
+    }
     let mut adv_value = None;
     if let Some(delta) = &delta {
         let adv = (adversarial_loss(&net.discriminate(delta)?)? * point_share)?;
@@ -241,7 +245,7 @@ mod tests {
 
     fn trainer(cfg: &ModelConfig, seed: u64) -> Trainer {
         let mut params = Params::new(seed, &Device::Cpu, DType::F32);
-        let net = GidSegNet::new(cfg, 3, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
+        let net = Network::new(cfg, 3, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
         let adam = AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 };
         Trainer::new(net, params, adam, 0.1).unwrap()
     }

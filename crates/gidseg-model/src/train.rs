@@ -8,7 +8,7 @@
 use crate::checkpoint::{self, CheckpointInfo};
 use crate::config::ModelConfig;
 use crate::dataset::{Augment, ScanData, gather_sample, to_input};
-use crate::network::GidSegNet;
+use crate::model::Network;
 use crate::optim::AdamConfig;
 use crate::params::Params;
 use crate::step::{StepLosses, Trainer};
@@ -164,9 +164,9 @@ pub fn build_network(
     gammas: &[f64],
     seed: u64,
     device: &Device,
-) -> candle_core::Result<(GidSegNet, Params)> {
+) -> candle_core::Result<(Network, Params)> {
     let mut params = Params::new(seed, device, DType::F32);
-    let net = GidSegNet::new(model, classes, gammas, &mut params)?;
+    let net = Network::new(model, classes, gammas, &mut params)?;
     Ok((net, params))
 }
 
@@ -180,7 +180,7 @@ pub fn voxel_order(mut voxel: Vec<u32>) -> Vec<u32> {
 /// Predicts every voxel of a scan: a tiling of samples that covers each voxel at least once, each
 /// voxel taking the class of its highest summed softmax over the samples that hold it.
 pub fn predict_voxels(
-    net: &GidSegNet,
+    net: &Network,
     scan: &ScanData,
     n_v: usize,
     rng: &mut ChaCha8Rng,
@@ -192,7 +192,7 @@ pub fn predict_voxels(
 /// As [`predict_voxels`] with `passes` independent tilings voting together: each voxel is seen in
 /// `passes` different random samples (test-time ensembling), at `passes` times the cost.
 pub fn predict_voxels_in_passes(
-    net: &GidSegNet,
+    net: &Network,
     scan: &ScanData,
     n_v: usize,
     passes: usize,
@@ -225,7 +225,7 @@ pub fn predict_voxels_in_passes(
 }
 
 /// The network's logits `[voxels, classes]` for the sample `voxel` of `scan` (no augmentation).
-pub fn sample_logits(net: &GidSegNet, scan: &ScanData, voxel: &[u32], device: &Device) -> candle_core::Result<Tensor> {
+pub fn sample_logits(net: &Network, scan: &ScanData, voxel: &[u32], device: &Device) -> candle_core::Result<Tensor> {
     let rows = gather_sample(scan, voxel, &net.config, None);
     let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
     Ok(net.forward(&input, None)?.logits)
@@ -233,7 +233,7 @@ pub fn sample_logits(net: &GidSegNet, scan: &ScanData, voxel: &[u32], device: &D
 
 /// Voxel-level validation over `scans`.
 pub fn validate(
-    net: &GidSegNet,
+    net: &Network,
     scans: &[ScanData],
     n_v: usize,
     seed: u64,
@@ -356,7 +356,7 @@ pub fn train(
     let mut last_metrics: Option<Metrics> = None;
     if setup.resume && last_path.exists() {
         let (tensors, info) = checkpoint::load(&last_path, &setup.device)?;
-        if info.config != setup.run_config {
+        if !same_config(&info.config, &setup.run_config) {
             return Err(TrainError::Config(format!(
                 "{}: the run's configuration differs from the checkpoint's; start a new run folder",
                 last_path.display()
@@ -501,6 +501,16 @@ fn finite(v: f64) -> serde_json::Value {
     if v.is_finite() { serde_json::json!(v) } else { serde_json::Value::Null }
 }
 
+/// Whether a checkpoint's stored configuration is the run's: equal JSON, or equal once both are read
+/// as run configs (keys added in later versions take their defaults, so older runs still resume).
+fn same_config(stored: &serde_json::Value, run: &serde_json::Value) -> bool {
+    stored == run
+        || matches!(
+            (crate::run::RunConfig::from_json(stored), crate::run::RunConfig::from_json(run)),
+            (Ok(a), Ok(b)) if a == b
+        )
+}
+
 /// The model's own tensors of a checkpoint, without the optimiser moments (`adam_*`).
 fn model_weights(tensors: &BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
     tensors.iter().filter(|(k, _)| !k.starts_with("adam_")).map(|(k, v)| (k.clone(), v.clone())).collect()
@@ -511,7 +521,7 @@ pub fn load_network(
     path: &Path,
     model: &ModelConfig,
     device: &Device,
-) -> Result<(GidSegNet, Params, CheckpointInfo), TrainError> {
+) -> Result<(Network, Params, CheckpointInfo), TrainError> {
     let (tensors, info) = checkpoint::load(path, device)?;
     let (net, params) = network_from(path, &tensors, &info, model, device)?;
     Ok((net, params, info))
@@ -524,7 +534,7 @@ pub(crate) fn network_from(
     info: &CheckpointInfo,
     model: &ModelConfig,
     device: &Device,
-) -> Result<(GidSegNet, Params), TrainError> {
+) -> Result<(Network, Params), TrainError> {
     let (net, params) = build_network(model, info.class_names.len(), &info.gammas, 0, device)?;
     params.assign(&model_weights(tensors)).map_err(|m| TrainError::Config(format!("{}: {m}", path.display())))?;
     Ok((net, params))

@@ -34,7 +34,7 @@ enum Command {
     Simulate(cmd::simulate::SimulateArgs),
     /// Preprocess a dataset into the network's cache (voxels, neighbours, PIM features, sparse labels).
     Preprocess(cmd::preprocess::PreprocessArgs),
-    /// Train GIDSeg on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
+    /// Train GIDSeg (or a baseline: model.model) on a preprocessed cache (validation, checkpoints, --resume, Ctrl-C saves).
     Train(cmd::train::TrainArgs),
     /// Label every point of scans or clouds with a trained checkpoint, in the input's own format.
     Predict(cmd::predict::PredictArgs),
@@ -46,6 +46,8 @@ enum Command {
     Plot(cmd::plot::PlotArgs),
     /// Draw a t-SNE of the network's Seg features of one scan's voxels, coloured by class (Fig. 7).
     Tsne(cmd::tsne::TsneArgs),
+    /// The paper's comparisons from one command: models x label ratios (Tables II, III), PIM ablation (Table IV).
+    Experiment(cmd::experiment::ExperimentArgs),
     /// Benchmarks on real scans: preprocessing steps, a training step, forward inference, prediction.
     Bench(cmd::bench::BenchArgs),
 }
@@ -73,6 +75,7 @@ fn main() -> std::process::ExitCode {
         Command::Render(args) => cmd::render::run(args),
         Command::Plot(args) => cmd::plot::run(args),
         Command::Tsne(args) => cmd::tsne::run(args),
+        Command::Experiment(args) => cmd::experiment::run(args),
         Command::Bench(args) => cmd::bench::run(args),
     };
     match result {

@@ -74,7 +74,24 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     Ok((train_set, val_set, schema))
 }
 
+/// The flag Ctrl-C raises, installed once a process (the demo and the experiments train many runs).
+fn interrupt_flag() -> Result<Arc<AtomicBool>> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    if let Some(f) = FLAG.get() {
+        return Ok(f.clone());
+    }
+    let flag = Arc::new(AtomicBool::new(false));
+    let raised = flag.clone();
+    ctrlc::set_handler(move || raised.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    Ok(FLAG.get_or_init(|| flag).clone())
+}
+
 pub fn run(args: TrainArgs) -> Result<()> {
+    run_to_end(args).map(|_| ())
+}
+
+/// Trains as `gidseg train` does; returns false where Ctrl-C stopped the run (its checkpoint saved).
+pub fn run_to_end(args: TrainArgs) -> Result<bool> {
     let cfg = match &args.config {
         Some(p) => RunConfig::load(p).map_err(anyhow::Error::msg)?,
         None => {
@@ -97,9 +114,8 @@ pub fn run(args: TrainArgs) -> Result<()> {
         val_set.len(),
         schema.class_names().join(", ")
     );
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    let stop = interrupt_flag()?;
+    stop.store(false, Ordering::SeqCst);
     let setup = cfg.train_setup(&schema.class_names(), &args.out, args.resume);
     let train_scans: Vec<_> = train_set.into_iter().map(|e| e.scan).collect();
     let val_scans: Vec<_> = val_set.into_iter().map(|e| e.scan).collect();
@@ -141,5 +157,5 @@ pub fn run(args: TrainArgs) -> Result<()> {
             args.out.display()
         );
     }
-    Ok(())
+    Ok(!summary.interrupted)
 }

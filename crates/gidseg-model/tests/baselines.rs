@@ -1,0 +1,176 @@
+//! The baselines (DGCNN, PointNet, PointNet++) through the same training loop, checkpoints and
+//! prediction as GIDSeg: each fits one real scan (a 6 m crop of SemanticKITTI 00/000000, six
+//! classes, all labels), reloads to identical predictions, and has no discriminator.
+
+use candle_core::{DType, Device};
+use gidseg_geom::prepare::{LocalMap, prepare};
+use gidseg_io::LabelSchema;
+use gidseg_model::config::{ModelConfig, ModelKind};
+use gidseg_model::dataset::ScanData;
+use gidseg_model::model::Network;
+use gidseg_model::network::random_input;
+use gidseg_model::params::Params;
+use gidseg_model::run::RunConfig;
+use gidseg_model::train::{TrainConfig, load_network, predict_voxels, train};
+use rand::SeedableRng;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+/// Narrow versions of the three baselines (the test checks the code paths and the fit, not the
+/// paper's sizes, which `gidseg experiment` trains).
+fn small(kind: ModelKind) -> ModelConfig {
+    let mut m = ModelConfig { model: kind, knn_m: 16, ..Default::default() };
+    m.dgcnn.edge_channels = vec![32, 32, 32];
+    m.dgcnn.embedding = 128;
+    m.dgcnn.head = vec![64, 32];
+    m.dgcnn.dropout = 0.0;
+    m.pointnet.local = vec![32, 32];
+    m.pointnet.global = vec![32, 64, 256];
+    m.pointnet.head = vec![128, 64];
+    m.pointnet.tnet_shared = vec![32, 64, 128];
+    m.pointnet.tnet_fc = vec![64, 32];
+    m.pointnet.dropout = 0.0;
+    m.pointnet2.mlps = vec![vec![32, 32, 64], vec![64, 64, 128], vec![128, 128, 256]];
+    m.pointnet2.fp = vec![vec![128, 128], vec![128, 64], vec![64, 64]];
+    m.pointnet2.radius = vec![1.0, 2.0, 4.0];
+    m.pointnet2.sample_ratio = vec![0.25; 3];
+    m.pointnet2.nsample = 16;
+    m.pointnet2.head = vec![64];
+    m.pointnet2.dropout = 0.0;
+    m
+}
+
+/// The real scan cropped to 12 m, every voxel annotated; None where the fixtures are missing.
+fn real_scan(cfg: &RunConfig) -> Option<(ScanData, Vec<String>)> {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/semantickitti");
+    if !data.is_dir() {
+        eprintln!("skipped: {} is missing", data.display());
+        return None;
+    }
+    let seq = gidseg_io::kitti::Sequence::new(&data, "00");
+    let cloud = seq.read_scan_with_labels("000000").unwrap();
+    let schema = LabelSchema::load("semantic-kitti-6").unwrap();
+    let classes = schema.map_labels(&seq.label_path("000000"), cloud.labels.as_ref().unwrap()).unwrap();
+    let map = LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&classes), center_points: cloud.len() };
+    let scan = prepare(&map, &cfg.preprocess, "00/000000").unwrap();
+    Some((scan, schema.class_names().iter().map(|s| s.to_string()).collect()))
+}
+
+const EPOCHS: usize = 14;
+
+fn config(kind: ModelKind, epochs: usize) -> RunConfig {
+    let mut cfg = RunConfig { model: small(kind), ..Default::default() };
+    cfg.preprocess.sample.n_v = 1024;
+    cfg.preprocess.accumulate.crop_radius = 6.0;
+    cfg.train = TrainConfig { epochs, batch_size: 1, samples_per_scan: 8, ..TrainConfig::default() };
+    cfg.train.augment.rotate_z = false;
+    cfg.resolve();
+    cfg
+}
+
+/// Trains `kind` on the cropped scan; returns the voxel accuracy over the scan and the seconds.
+fn fit(kind: ModelKind, epochs: usize) -> Option<(f64, f64)> {
+    let cfg = config(kind, epochs);
+    let (scan, names) = real_scan(&cfg)?;
+    let started = Instant::now();
+    let dir = tempfile::tempdir().unwrap();
+    let names: Vec<&str> = names.iter().map(|s| s.as_str()).collect();
+    let setup = cfg.train_setup(&names, dir.path(), false);
+    let stop = AtomicBool::new(false);
+    train(&setup, std::slice::from_ref(&scan), &[], &stop, &mut |_| {}).unwrap();
+    let checkpoint = dir.path().join("last.safetensors");
+    let (net, _, _) = load_network(&checkpoint, &cfg.model, &Device::Cpu).unwrap();
+    let n_v = cfg.preprocess.sample.n_v;
+    let predict = |net: &Network| {
+        predict_voxels(net, &scan, n_v, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &Device::Cpu).unwrap()
+    };
+    let pred = predict(&net);
+    // A checkpoint reloads to identical predictions.
+    let (again, _, _) = load_network(&checkpoint, &cfg.model, &Device::Cpu).unwrap();
+    assert_eq!(predict(&again), pred, "{kind:?}: a reloaded checkpoint predicts differently");
+    let scored: Vec<(u16, u16)> = scan.labels.iter().copied().zip(pred).filter(|(t, _)| *t != u16::MAX).collect();
+    let acc = scored.iter().filter(|(t, p)| t == p).count() as f64 / scored.len() as f64;
+    let secs = started.elapsed().as_secs_f64();
+    eprintln!("{kind:?}: {} voxels, accuracy {acc:.3}, {secs:.1} s", scan.len());
+    Some((acc, secs))
+}
+
+#[test]
+fn each_baseline_fits_one_real_scan() {
+    // One after another, so that each has the machine's threads.
+    for (kind, floor) in [(ModelKind::Dgcnn, 0.90), (ModelKind::Pointnet, 0.90), (ModelKind::Pointnet2, 0.90)] {
+        if let Some((acc, secs)) = fit(kind, EPOCHS) {
+            assert!(acc >= floor, "{kind:?}: voxel accuracy {acc:.3} below {floor}");
+            assert!(secs < 60.0, "{kind:?}: took {secs:.1} s");
+        }
+    }
+}
+
+#[test]
+fn baselines_read_no_pim_and_have_no_discriminator() {
+    for kind in [ModelKind::Dgcnn, ModelKind::Pointnet, ModelKind::Pointnet2] {
+        let mut cfg = small(kind);
+        cfg.pim_j = 4;
+        cfg.pim_k = 16;
+        assert_eq!(cfg.pim_dim(), 0, "{kind:?}");
+        let mut params = Params::new(7, &Device::Cpu, DType::F32);
+        let net = Network::new(&cfg, 5, &[], &mut params).unwrap();
+        assert!(!net.has_discriminator());
+        assert!(params.vars().all(|(name, _)| name.starts_with(kind.name())), "{kind:?} parameter names");
+        let input = random_input(2, 256, 0, 16, 3, &Device::Cpu).unwrap();
+        let out = net.forward(&input, None).unwrap();
+        assert_eq!(out.logits.dims(), &[512, 5]);
+        assert!(out.f_pid_hat.is_none());
+        assert_eq!(out.regularizer.is_some(), kind == ModelKind::Pointnet);
+        let delta = out.logits.zeros_like().unwrap();
+        assert!(net.discriminate(&delta).unwrap_err().to_string().contains("no discriminator"));
+    }
+}
+
+#[test]
+fn samples_of_a_batch_do_not_mix() {
+    // Each sample's prediction depends on its own points only (global features, grouping and
+    // interpolation stay within a sample): a batch of two equals the two samples alone.
+    for kind in [ModelKind::Dgcnn, ModelKind::Pointnet, ModelKind::Pointnet2] {
+        let cfg = small(kind);
+        let mut params = Params::new(11, &Device::Cpu, DType::F32);
+        let net = Network::new(&cfg, 4, &[], &mut params).unwrap();
+        let both = random_input(2, 200, 0, 16, 5, &Device::Cpu).unwrap();
+        let joint = net.forward(&both, None).unwrap().logits;
+        for b in 0..2 {
+            let one = gidseg_model::network::NetInput {
+                batch: 1,
+                points: both.points.narrow(0, b * 200, 200).unwrap(),
+                pim: None,
+                dist2: None,
+            };
+            let alone = net.forward(&one, None).unwrap().logits;
+            let diff = (joint.narrow(0, b * 200, 200).unwrap() - alone)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-4, "{kind:?} sample {b}: differs by {diff}");
+        }
+    }
+}
+
+#[test]
+fn model_names_parse_and_bad_baseline_sizes_are_errors() {
+    for kind in [ModelKind::Gidseg, ModelKind::Dgcnn, ModelKind::Pointnet, ModelKind::Pointnet2] {
+        assert_eq!(ModelKind::parse(kind.name()), Some(kind));
+    }
+    assert_eq!(ModelKind::parse("pointnet3"), None);
+    let e = RunConfig::parse(
+        std::path::Path::new("b.toml"),
+        "[model]\nmodel = \"pointnet2\"\n[model.pointnet2]\nradius = [1.0]\n",
+    )
+    .unwrap_err();
+    assert!(e.contains("b.toml") && e.contains("one entry a level"), "{e}");
+    let cfg = RunConfig::parse(std::path::Path::new("d.toml"), "[model]\nmodel = \"dgcnn\"\n").unwrap();
+    assert_eq!(cfg.train.lr, cfg.model.dgcnn.lr, "a baseline trains at its own learning rate");
+}
