@@ -32,6 +32,12 @@ impl Linear {
     }
 }
 
+/// The bound of Kaiming-uniform weights for a layer of `fan_in` inputs followed by a LeakyReLU of
+/// `slope`: U(-b, b) with b = sqrt(6 / ((1 + slope^2) fan_in)), variance 2 / ((1 + slope^2) fan_in).
+pub fn kaiming_bound(fan_in: usize, slope: f64) -> f64 {
+    (6.0 / ((1.0 + slope * slope) * fan_in as f64)).sqrt()
+}
+
 impl Params {
     pub fn new(seed: u64, device: &Device, dtype: DType) -> Self {
         Params { vars: BTreeMap::new(), rng: ChaCha8Rng::seed_from_u64(seed), device: device.clone(), dtype }
@@ -71,8 +77,7 @@ impl Params {
     /// 2 / ((1 + slope^2) in)), bias U(-1/sqrt(in), 1/sqrt(in)): deep stacks without normalisation
     /// keep their signal, where PyTorch's default shrinks it by about sqrt(6) a layer.
     pub fn linear_kaiming(&mut self, name: &str, inp: usize, out: usize, slope: f64) -> Result<Linear> {
-        let bound = (6.0 / ((1.0 + slope * slope) * inp as f64)).sqrt();
-        let w = self.uniform(&format!("{name}.weight"), &[out, inp], bound)?;
+        let w = self.uniform(&format!("{name}.weight"), &[out, inp], kaiming_bound(inp, slope))?;
         let b = self.uniform(&format!("{name}.bias"), &[out], 1.0 / (inp as f64).sqrt())?;
         Ok(Linear { w, b: Some(b) })
     }

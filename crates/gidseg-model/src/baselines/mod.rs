@@ -10,7 +10,7 @@ pub use pointnet::PointNet;
 pub use pointnet2::PointNet2;
 
 use crate::network::{dropout, leaky};
-use crate::params::{Linear, Params};
+use crate::params::{Linear, Params, kaiming_bound};
 use candle_core::{Result, Tensor};
 use rand_chacha::ChaCha8Rng;
 
@@ -68,7 +68,7 @@ impl Head {
             (0, _) | (_, None) => None,
             (g, Some(first)) => {
                 // PyTorch's bound for the first layer's whole fan-in.
-                let bound = (6.0 / ((1.0 + SLOPE * SLOPE) * (c_local + g) as f64)).sqrt();
+                let bound = kaiming_bound(c_local + g, SLOPE);
                 let w = params.uniform(&format!("{prefix}.global.weight"), &[first.w.dim(0)?, g], bound)?;
                 Some(Linear { w, b: None })
             }

@@ -31,10 +31,7 @@ impl TNet {
 
     /// `[batch, k, k]` for `x`, `[batch * n, k]`.
     fn forward(&self, x: &Tensor, batch: usize, slope: f64) -> Result<Tensor> {
-        let (rows, _) = x.dims2()?;
-        let h = mlp_forward(&self.shared, x, slope)?;
-        let c = h.dim(1)?;
-        let g = mlp_forward(&self.fc, &h.reshape((batch, rows / batch, c))?.max(1)?, slope)?;
+        let g = mlp_forward(&self.fc, &global_max(&mlp_forward(&self.shared, x, slope)?, batch)?, slope)?;
         self.out.forward(&g)?.reshape((batch, self.k, self.k))
     }
 }

@@ -11,7 +11,8 @@
 use super::{demo, predict, preprocess, train};
 use anyhow::{Context, Result, bail};
 use gidseg_eval::tables::{self, CellResult};
-use gidseg_io::LabelSchema;
+use gidseg_geom::cache::{Dataset, schema_for};
+use gidseg_io::kitti::Sequence;
 use gidseg_model::config::ModelKind;
 use gidseg_model::run::RunConfig;
 use std::path::{Path, PathBuf};
@@ -210,23 +211,21 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
         bail!("interrupted while training {}; the same command resumes it", cell.name);
     }
     let pred_dir = dir.join("predictions");
-    let schema_name = cell.config.preprocess.labels.schema.clone().unwrap_or_else(|| "semantic-kitti-6".into());
-    let schema = LabelSchema::load(&schema_name)?;
+    let schema = schema_for(Dataset::SemanticKitti, &cell.config.preprocess, &[])?;
     let mut pairs = Vec::new();
     for entry in &data.test {
-        let (input, sequences) = match entry.split_once('/') {
-            Some((seq, scan)) => {
-                (data.root.join("sequences").join(seq).join("velodyne").join(format!("{scan}.bin")), None)
-            }
-            None => (data.root.clone(), Some(vec![entry.clone()])),
+        // A test entry is a whole sequence ("08") or one of its scans ("00/000002").
+        let (seq, scan) = match entry.split_once('/') {
+            Some((seq, scan)) => (Sequence::new(&data.root, seq), Some(scan)),
+            None => (Sequence::new(&data.root, entry.as_str()), None),
         };
         let pargs = predict::PredictArgs {
             checkpoint: run_dir.join("best.safetensors"),
-            input,
+            input: scan.map_or_else(|| data.root.clone(), |s| seq.scan_path(s)),
             out: pred_dir.clone(),
             format: None,
             coverage: predict::CoverageArg::Full,
-            sequences: sequences.clone(),
+            sequences: scan.is_none().then(|| vec![seq.id.clone()]),
             schema: None,
             force: false,
             crop_radius: None,
@@ -236,13 +235,13 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             json: false,
         };
         predict::predict(&pargs, true)?;
-        pairs.extend(match entry.split_once('/') {
-            Some((seq, scan)) => gidseg_eval::match_scans(
-                &pred_dir.join("sequences").join(seq).join("predictions").join(format!("{scan}.label")),
-                &data.root.join("sequences").join(seq).join("labels").join(format!("{scan}.label")),
+        pairs.extend(match scan {
+            Some(s) => gidseg_eval::match_scans(
+                &Sequence::new(&pred_dir, seq.id.as_str()).prediction_path(s),
+                &seq.label_path(s),
                 None,
             )?,
-            None => gidseg_eval::match_scans(&pred_dir, &data.root, sequences.as_deref())?,
+            None => gidseg_eval::match_scans(&pred_dir, &data.root, pargs.sequences.as_deref())?,
         });
     }
     let report = gidseg_eval::evaluate_scans(&pairs, &schema)?;
