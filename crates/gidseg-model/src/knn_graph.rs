@@ -80,25 +80,37 @@ crate::simd::dispatch_avx2! {
     }
 }
 
-/// A running selection of the `m` smallest (distance, index) pairs, sorted ascending.
+/// A selection of the `m` smallest (distance, index) pairs of a row. Candidates at or below a
+/// threshold are appended to a buffer; when it fills, a partial sort keeps the `m` best and
+/// tightens the threshold. Appending costs a store, where a sorted insert would shift m entries
+/// each time (about m ln(n/m) inserts a row when rows come in random order).
 struct TopM {
     m: usize,
-    d: Vec<f32>,
+    /// The selected indices of the last row, nearest first, ties to the lower index.
     j: Vec<u32>,
-    /// Start from the neighbours left by the previous row instead of the first m candidates.
+    /// Start the threshold from the neighbours left by the previous row instead of the first m candidates.
     seed_from_previous: bool,
-    seed: Vec<(f32, u32)>,
+    buf: Vec<(f32, u32)>,
 }
+
+/// Buffer capacity, in multiples of m: larger compacts less often but holds more losers.
+const BUFFER_FACTOR: usize = 4;
 
 impl TopM {
     fn new(m: usize) -> Self {
-        TopM {
-            m,
-            d: Vec::with_capacity(m + 1),
-            j: Vec::with_capacity(m + 1),
-            seed_from_previous: false,
-            seed: Vec::with_capacity(m),
+        TopM { m, j: Vec::with_capacity(m), seed_from_previous: false, buf: Vec::with_capacity(BUFFER_FACTOR * m + 16) }
+    }
+
+    /// Keeps the m smallest of the buffer by (distance, index) and returns the new threshold.
+    #[inline(always)]
+    fn compact(&mut self) -> f32 {
+        let m = self.m;
+        let by = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        if self.buf.len() > m {
+            self.buf.select_nth_unstable_by(m - 1, by);
+            self.buf.truncate(m);
         }
+        self.buf.iter().fold(f32::NEG_INFINITY, |t, e| t.max(e.0))
     }
 
     /// Selects over one Gram row (inlined into the AVX2 build of [`select_top_m`]): the distance to j is `|x_j|^2 - 2 <x_i, x_j>` (+ the constant
@@ -107,30 +119,18 @@ impl TopM {
     fn select(&mut self, gram_row: &[f32], norms: &[f32]) {
         let (m, n) = (self.m, gram_row.len());
         let dist = |j: u32| norms[j as usize] - 2.0 * gram_row[j as usize];
-        let mut seed = std::mem::take(&mut self.seed);
-        seed.clear();
-        if self.seed_from_previous && self.j.len() == m {
-            seed.extend(self.j.iter().map(|&j| (dist(j), j)));
+        // Any m distinct candidates bound the m-th smallest distance from above.
+        let mut thr = if self.seed_from_previous && self.j.len() == m {
+            self.j.iter().map(|&j| dist(j)).fold(f32::NEG_INFINITY, f32::max)
         } else {
-            seed.extend((0..m as u32).map(|j| (dist(j), j)));
-        }
-        seed.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        self.d.clear();
-        self.j.clear();
-        for &(d, j) in &seed {
-            self.d.push(d);
-            self.j.push(j);
-        }
-        self.seed = seed;
-        let last = m - 1;
-        let mut thr = self.d[last];
-        // With a seeded start every candidate is scanned (a seed may be re-met: `insert` skips it);
-        // otherwise the first m are already held.
-        let first_candidate = if self.seed_from_previous { 0 } else { m };
-        // Most candidates lose to the current m-th best: test a chunk's minimum first (fixed-size, so
-        // it vectorises), and walk the chunk only when something in it can enter.
+            (0..m as u32).map(dist).fold(f32::NEG_INFINITY, f32::max)
+        };
+        self.buf.clear();
+        let cap = BUFFER_FACTOR * m;
+        // Most candidates lose to the threshold: test a chunk lane-wise first (fixed size, so it
+        // vectorises), and walk the chunk only when something in it can enter.
         const CHUNK: usize = 16;
-        let mut j0 = first_candidate;
+        let mut j0 = 0;
         while j0 + CHUNK <= n {
             let g: &[f32; CHUNK] = gram_row[j0..j0 + CHUNK].try_into().expect("chunk");
             let nn: &[f32; CHUNK] = norms[j0..j0 + CHUNK].try_into().expect("chunk");
@@ -138,13 +138,19 @@ impl TopM {
             for t in 0..CHUNK {
                 vals[t] = nn[t] - 2.0 * g[t];
             }
-            let lowest = vals.iter().fold(f32::INFINITY, |a, &b| if b < a { b } else { a });
-            if lowest <= thr {
-                for (t, &v) in vals.iter().enumerate() {
-                    if v <= thr {
-                        self.insert(v, (j0 + t) as u32);
-                        thr = self.d[last];
-                    }
+            // A lane-wise mask, not a running minimum: a serial min chain would cost a latency a lane.
+            let mut mask = 0u32;
+            for (t, &v) in vals.iter().enumerate() {
+                mask |= ((v <= thr) as u32) << t;
+            }
+            if mask != 0 {
+                while mask != 0 {
+                    let t = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    self.buf.push((vals[t], (j0 + t) as u32));
+                }
+                if self.buf.len() >= cap {
+                    thr = self.compact();
                 }
             }
             j0 += CHUNK;
@@ -152,28 +158,13 @@ impl TopM {
         for j in j0..n {
             let v = norms[j] - 2.0 * gram_row[j];
             if v <= thr {
-                self.insert(v, j as u32);
-                thr = self.d[last];
+                self.buf.push((v, j as u32));
             }
         }
-    }
-
-    /// Inserts in (distance, index) order, so lower indices win ties, and drops the largest; a
-    /// candidate not below the current last, or an index already held (a seed met again), is skipped.
-    fn insert(&mut self, d: f32, j: u32) {
-        let last = self.m - 1;
-        let below_last = d < self.d[last] || (d == self.d[last] && j < self.j[last]);
-        if !below_last || self.j.contains(&j) {
-            return;
-        }
-        let mut pos = last;
-        while pos > 0 && (self.d[pos - 1] > d || (self.d[pos - 1] == d && self.j[pos - 1] > j)) {
-            pos -= 1;
-        }
-        self.d.insert(pos, d);
-        self.j.insert(pos, j);
-        self.d.truncate(self.m);
-        self.j.truncate(self.m);
+        self.compact();
+        self.buf.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        self.j.clear();
+        self.j.extend(self.buf.iter().map(|e| e.1));
     }
 }
 
