@@ -1,7 +1,7 @@
 //! Criterion benchmarks of the network's hot kernels at the paper's size (N_v = 4096).
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use gidseg_model::knn_graph::knn_graph;
+use gidseg_model::knn_graph::{knn_graph, knn_graph_gemm};
 use rand::{Rng, SeedableRng};
 
 fn features(n: usize, c: usize) -> Vec<f32> {
@@ -16,6 +16,8 @@ fn bench_knn(c: &mut Criterion) {
     g.sample_size(10);
     for (layer, (ch, x)) in inputs.iter().enumerate() {
         g.bench_function(format!("layer{layer}_n4096_c{ch}_m20"), |b| b.iter(|| knn_graph(x, 1, n, *ch, 20)));
+        // The sgemm-then-scan path, the one CPUs without AVX-512 run: the fused kernel's baseline.
+        g.bench_function(format!("gemm_layer{layer}_n4096_c{ch}_m20"), |b| b.iter(|| knn_graph_gemm(x, 1, n, *ch, 20)));
     }
     g.bench_function("four_layers_n4096_m20", |b| {
         b.iter(|| {

@@ -1,11 +1,15 @@
 //! Dynamic kNN graphs in feature space, built outside the autograd graph in plain Rust.
 //!
 //! For each of the `n` points of a batch element, the `m` nearest points (itself included, as in
-//! DGCNN) by squared Euclidean distance of their `c`-dimensional features. Distances come from row
-//! blocks of the Gram matrix (one sgemm each) fused with a top-m selection, so the n x n matrix never
-//! exists whole: memory stays at one block a thread, and the cores work on separate blocks.
+//! DGCNN) by squared Euclidean distance of their `c`-dimensional features, ranked by
+//! `|x_j|^2 - 2 <x_i, x_j>` (the constant `|x_i|^2` does not change the order). The n x n matrix
+//! never exists whole. Where the CPU has AVX-512, [`fused`] computes register tiles of the Gram
+//! matrix and tests them against each row's running threshold before they leave the registers;
+//! elsewhere, row blocks of the Gram matrix come from one sgemm each and are scanned after it.
 
 use rayon::prelude::*;
+
+mod fused;
 
 /// Rows of the Gram matrix a task computes: enough for the sgemm to run near peak, few enough that
 /// the block (`ROW_BLOCK * n` floats, 1 MiB at n = 4096) stays in L2 for the selection after it.
@@ -15,9 +19,32 @@ const ROW_BLOCK: usize = 64;
 /// `[batch, n, c]` in `x`. Returns `[batch, n, m]` neighbour indices into the flattened
 /// `[batch * n]` points (element b's lie in `b*n .. (b+1)*n`), nearest first, ties to the lower index.
 pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+    if fused::available() { knn_graph_fused(x, batch, n, c, m) } else { knn_graph_gemm(x, batch, n, c, m) }
+}
+
+/// [`knn_graph`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
+pub fn knn_graph_fused(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+    check_shapes(x, batch, n, c, m);
+    if !fused::available() {
+        return knn_graph_gemm(x, batch, n, c, m);
+    }
+    let mut out = vec![0u32; batch * n * m];
+    out.par_chunks_mut(n * m).enumerate().for_each(|(b, elem_out)| {
+        let xb = &x[b * n * c..(b + 1) * n * c];
+        fused::element(xb, n, c, m, (b * n) as u32, elem_out);
+    });
+    out
+}
+
+fn check_shapes(x: &[f32], batch: usize, n: usize, c: usize, m: usize) {
     assert_eq!(x.len(), batch * n * c, "feature buffer must be [batch, n, c]");
     assert!(m >= 1 && m <= n, "need 1 <= m <= n (m = {m}, n = {n})");
-    let norms: Vec<f32> = x.chunks_exact(c).map(|r| r.iter().map(|v| v * v).sum()).collect();
+}
+
+/// [`knn_graph`] by row blocks of the Gram matrix from the `gemm` crate, scanned after each sgemm.
+pub fn knn_graph_gemm(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+    check_shapes(x, batch, n, c, m);
+    let norms = row_norms(x, c);
     let mut out = vec![0u32; batch * n * m];
     out.par_chunks_mut(n * m).enumerate().for_each(|(b, elem_out)| {
         let xb = &x[b * n * c..(b + 1) * n * c];
@@ -30,18 +57,37 @@ pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u
                 let rows = rows_out.len() / m;
                 gram_rows(xb, n, c, r0, rows, gram);
                 for r in 0..rows {
+                    let row = &gram[r * n..(r + 1) * n];
                     // Consecutive rows are usually near each other (callers keep samples in voxel
                     // order), so the previous row's neighbours are a good first guess.
-                    top.seed_from_previous = r > 0;
-                    select_top_m(top, &gram[r * n..(r + 1) * n], nb);
-                    for (o, j) in rows_out[r * m..(r + 1) * m].iter_mut().zip(&top.j) {
-                        *o = j + offset;
-                    }
+                    let seeded = r > 0 && top.j.len() == m;
+                    select_top_m(top, row, nb, seeded);
+                    top.finish(|j| nb[j] - 2.0 * row[j], n, &mut rows_out[r * m..(r + 1) * m], offset);
                 }
             },
         );
     });
     out
+}
+
+/// `|x_j|^2` of each row of a `[rows, c]` buffer.
+fn row_norms(x: &[f32], c: usize) -> Vec<f32> {
+    x.chunks_exact(c).map(|r| dot(r, r)).collect()
+}
+
+/// A dot product in eight independent lanes: a single running sum would wait one add latency an
+/// element (the compiler may not reorder float sums).
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(p, q)| p * q).sum();
+    for (pa, pb) in ca.zip(cb) {
+        for l in 0..8 {
+            lanes[l] += pa[l] * pb[l];
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
 }
 
 /// `gram[r * n + j] = <x[r0 + r], x[j]>` for `r < rows`, by one single-threaded sgemm.
@@ -75,8 +121,8 @@ fn gram_rows(x: &[f32], n: usize, c: usize, r0: usize, rows: usize, gram: &mut [
 }
 
 crate::simd::dispatch_avx2! {
-    fn select_top_m(top: &mut TopM, gram_row: &[f32], norms: &[f32]) {
-        top.select(gram_row, norms)
+    fn select_top_m(top: &mut TopM, gram_row: &[f32], norms: &[f32], seeded: bool) {
+        top.select(gram_row, norms, seeded)
     }
 }
 
@@ -84,49 +130,95 @@ crate::simd::dispatch_avx2! {
 /// threshold are appended to a buffer; when it fills, a partial sort keeps the `m` best and
 /// tightens the threshold. Appending costs a store, where a sorted insert would shift m entries
 /// each time (about m ln(n/m) inserts a row when rows come in random order).
+///
+/// Exact whenever the starting threshold is at least the row's m-th smallest distance (then every
+/// one of the m smallest is appended); [`TopM::finish`] detects the other case (fewer than m
+/// candidates held) and ranks the whole row instead.
+#[derive(Debug, Clone)]
 struct TopM {
     m: usize,
-    /// The selected indices of the last row, nearest first, ties to the lower index.
+    /// The selected indices of the last finished row, nearest first, ties to the lower index.
     j: Vec<u32>,
-    /// Start the threshold from the neighbours left by the previous row instead of the first m candidates.
-    seed_from_previous: bool,
+    /// The current threshold: a candidate at or below it is appended.
+    thr: f32,
     buf: Vec<(f32, u32)>,
 }
 
 /// Buffer capacity, in multiples of m: larger compacts less often but holds more losers.
 const BUFFER_FACTOR: usize = 4;
 
+fn by_distance_then_index(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
+    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
+}
+
 impl TopM {
     fn new(m: usize) -> Self {
-        TopM { m, j: Vec::with_capacity(m), seed_from_previous: false, buf: Vec::with_capacity(BUFFER_FACTOR * m + 16) }
+        TopM { m, j: Vec::with_capacity(m), thr: f32::INFINITY, buf: Vec::with_capacity(BUFFER_FACTOR * m + 64) }
     }
 
-    /// Keeps the m smallest of the buffer by (distance, index) and returns the new threshold.
+    /// Starts a row with the threshold `thr` (the largest distance of any m distinct candidates).
     #[inline(always)]
-    fn compact(&mut self) -> f32 {
+    fn start(&mut self, thr: f32) {
+        self.thr = thr;
+        self.buf.clear();
+    }
+
+    /// Appends a candidate already known to be at or below the threshold; compacts when full.
+    #[inline(always)]
+    fn push(&mut self, d: f32, j: u32) {
+        self.buf.push((d, j));
+    }
+
+    /// Compacts when the buffer is full: keeps the m smallest and tightens the threshold.
+    #[inline(always)]
+    fn compact_if_full(&mut self) {
+        if self.buf.len() >= BUFFER_FACTOR * self.m {
+            self.compact();
+        }
+    }
+
+    fn compact(&mut self) {
         let m = self.m;
-        let by = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
         if self.buf.len() > m {
-            self.buf.select_nth_unstable_by(m - 1, by);
+            self.buf.select_nth_unstable_by(m - 1, by_distance_then_index);
             self.buf.truncate(m);
         }
-        self.buf.iter().fold(f32::NEG_INFINITY, |t, e| t.max(e.0))
+        if self.buf.len() == m {
+            self.thr = self.buf.iter().fold(f32::NEG_INFINITY, |t, e| t.max(e.0));
+        }
     }
 
-    /// Selects over one Gram row (inlined into the AVX2 build of [`select_top_m`]): the distance to j is `|x_j|^2 - 2 <x_i, x_j>` (+ the constant
-    /// `|x_i|^2`, which does not change the order).
+    /// Ends the row: writes the m nearest, nearest first, into `out` (plus `offset`). Where fewer
+    /// than m candidates were held (a starting threshold below the m-th distance by rounding, or
+    /// NaN features), ranks every column by `dist` instead, NaN last.
+    fn finish(&mut self, dist: impl Fn(usize) -> f32, n: usize, out: &mut [u32], offset: u32) {
+        let m = self.m;
+        if self.buf.len() < m {
+            self.buf.clear();
+            self.buf.extend((0..n).map(|j| (dist(j), j as u32)));
+        }
+        self.compact();
+        self.buf.sort_unstable_by(by_distance_then_index);
+        self.j.clear();
+        self.j.extend(self.buf.iter().map(|e| e.1));
+        for (o, &j) in out.iter_mut().zip(&self.j) {
+            *o = j + offset;
+        }
+    }
+
+    /// Scans one Gram row (inlined into the AVX2 build of [`select_top_m`]), starting from the
+    /// previous row's neighbours when `seeded`, else from the first m columns.
     #[inline(always)]
-    fn select(&mut self, gram_row: &[f32], norms: &[f32]) {
+    fn select(&mut self, gram_row: &[f32], norms: &[f32], seeded: bool) {
         let (m, n) = (self.m, gram_row.len());
         let dist = |j: u32| norms[j as usize] - 2.0 * gram_row[j as usize];
         // Any m distinct candidates bound the m-th smallest distance from above.
-        let mut thr = if self.seed_from_previous && self.j.len() == m {
+        let thr = if seeded {
             self.j.iter().map(|&j| dist(j)).fold(f32::NEG_INFINITY, f32::max)
         } else {
             (0..m as u32).map(dist).fold(f32::NEG_INFINITY, f32::max)
         };
-        self.buf.clear();
-        let cap = BUFFER_FACTOR * m;
+        self.start(thr);
         // Most candidates lose to the threshold: test a chunk lane-wise first (fixed size, so it
         // vectorises), and walk the chunk only when something in it can enter.
         const CHUNK: usize = 16;
@@ -139,6 +231,7 @@ impl TopM {
                 vals[t] = nn[t] - 2.0 * g[t];
             }
             // A lane-wise mask, not a running minimum: a serial min chain would cost a latency a lane.
+            let thr = self.thr;
             let mut mask = 0u32;
             for (t, &v) in vals.iter().enumerate() {
                 mask |= ((v <= thr) as u32) << t;
@@ -147,24 +240,18 @@ impl TopM {
                 while mask != 0 {
                     let t = mask.trailing_zeros() as usize;
                     mask &= mask - 1;
-                    self.buf.push((vals[t], (j0 + t) as u32));
+                    self.push(vals[t], (j0 + t) as u32);
                 }
-                if self.buf.len() >= cap {
-                    thr = self.compact();
-                }
+                self.compact_if_full();
             }
             j0 += CHUNK;
         }
         for j in j0..n {
             let v = norms[j] - 2.0 * gram_row[j];
-            if v <= thr {
-                self.buf.push((v, j as u32));
+            if v <= self.thr {
+                self.push(v, j as u32);
             }
         }
-        self.compact();
-        self.buf.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        self.j.clear();
-        self.j.extend(self.buf.iter().map(|e| e.1));
     }
 }
 
@@ -201,13 +288,23 @@ mod tests {
         (0..c).map(|k| (x[i * c + k] as f64 - x[j * c + k] as f64).powi(2)).sum()
     }
 
-    /// The fast graph's neighbours must be as near as brute force's, up to f32 rounding of the
-    /// Gram-matrix form (an exact index match would fail on near-ties, which are legitimate).
+    type GraphFn = fn(&[f32], usize, usize, usize, usize) -> Vec<u32>;
+    const PATHS: [(&str, GraphFn); 2] = [("fused", knn_graph_fused), ("gemm", knn_graph_gemm)];
+
+    /// Both fast paths' neighbours must be as near as brute force's, up to f32 rounding of the
+    /// Gram-matrix form (an exact index match would fail on near-ties, which are legitimate). The
+    /// sizes cross the fused kernel's tile (6), panel (64) and task (48 rows) boundaries; random
+    /// rows defeat the index-neighbour seeds, so the buffers compact many times.
     #[test]
     fn matches_brute_force_on_random_features() {
-        for (batch, n, c, m) in [(1, 300, 3, 20), (2, 257, 64, 20), (1, 130, 128, 7), (1, 20, 5, 20)] {
+        for ((batch, n, c, m), (name, path)) in
+            [(1, 300, 3, 20), (2, 257, 64, 20), (1, 130, 128, 7), (1, 20, 5, 20), (1, 70, 1, 70)]
+                .into_iter()
+                .flat_map(|s| PATHS.map(|p| (s, p)))
+        {
+            println!("{name}: batch {batch}, n {n}, c {c}, m {m}");
             let x = random_features(batch, n, c, (n * c) as u64);
-            let fast = knn_graph(&x, batch, n, c, m);
+            let fast = path(&x, batch, n, c, m);
             let brute = knn_graph_brute_force(&x, batch, n, c, m);
             for row in 0..batch * n {
                 let f = &fast[row * m..(row + 1) * m];
@@ -233,6 +330,27 @@ mod tests {
         // Exact arithmetic (small integers): the orders, ties included, must agree index for index.
         let n = 200;
         let x: Vec<f32> = (0..n).flat_map(|i| [(i % 10) as f32, (i / 10) as f32, ((i * 7) % 3) as f32]).collect();
-        assert_eq!(knn_graph(&x, 1, n, 3, 9), knn_graph_brute_force(&x, 1, n, 3, 9));
+        for (name, path) in PATHS {
+            assert_eq!(path(&x, 1, n, 3, 9), knn_graph_brute_force(&x, 1, n, 3, 9), "{name}");
+        }
+    }
+
+    /// A NaN feature row ranks nowhere for the others and still gets m distinct neighbours itself
+    /// (the whole-row fallback), on both paths.
+    #[test]
+    fn nan_rows_still_get_m_distinct_neighbours() {
+        let (n, c, m) = (100, 4, 10);
+        let mut x = random_features(1, n, c, 3);
+        x[17 * c] = f32::NAN;
+        for (name, path) in PATHS {
+            let g = path(&x, 1, n, c, m);
+            for row in 0..n {
+                let mut r = g[row * m..(row + 1) * m].to_vec();
+                assert!(row == 17 || !r.contains(&17), "{name}: row {row} picked the NaN point");
+                r.sort();
+                r.dedup();
+                assert_eq!(r.len(), m, "{name}: row {row}");
+            }
+        }
     }
 }
