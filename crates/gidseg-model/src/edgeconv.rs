@@ -36,7 +36,7 @@ impl EdgeConv {
     pub fn forward(&self, x: &Tensor, graph: &Graph) -> Result<Tensor> {
         let a = x.matmul(&self.phi.t()?)?;
         let b = x.matmul(&(&self.omega - &self.phi)?.t()?)?.broadcast_add(&self.bias)?;
-        candle_nn::ops::leaky_relu(&(gather_max(&a, graph)? + b)?, self.slope)
+        crate::activation::leaky_relu(&(gather_max(&a, graph)? + b)?, self.slope)
     }
 
     /// The textbook form: gather `[rows, m, 2 in]` edge features, one linear map, max over m.

@@ -2,6 +2,7 @@
 //! and its training. The graphs are built outside the autograd graph (plain Rust); the network's
 //! hot op, EdgeConv's gather-max, is a fused custom op with its own backward.
 
+pub mod activation;
 pub mod baselines;
 pub mod bench;
 pub mod checkpoint;

@@ -137,7 +137,7 @@ pub struct GidSegNet {
 pub const DISCRIMINATOR_PREFIX: &str = "disc.";
 
 pub(crate) fn leaky(x: &Tensor, slope: f64) -> Result<Tensor> {
-    candle_nn::ops::leaky_relu(x, slope)
+    crate::activation::leaky_relu(x, slope)
 }
 
 /// Inverted dropout with a mask from the run's seeded stream (candle's own draws are not seeded).
