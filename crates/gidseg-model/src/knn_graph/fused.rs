@@ -136,7 +136,7 @@ impl Task {
                     }
                 }
                 let xr = &self.xr[base * c..(base + TILE_ROWS) * c];
-                let masks = tile_masks(xr, c, panel, pn, &thr, &mut self.vals);
+                let masks = tile_masks(&Tile { xr, c, panel, norms: pn, thr }, &mut self.vals);
                 for (i, &mask) in masks.iter().enumerate() {
                     if mask == 0 || base + i >= rows {
                         continue;
@@ -158,41 +158,38 @@ impl Task {
     }
 }
 
-/// One 6 x 64 tile: `vals[i][t] = |x_t|^2 - 2 <x_i, x_t>` for the tile's rows `xr` (`[6, c]`) and
-/// the panel's columns; bit t of `masks[i]` says `vals[i][t] <= thr[i]`. A row's values are stored
-/// only when some bit is set.
-fn tile_masks(
-    xr: &[f32],
+/// One 6 x 64 tile's operands: the rows `xr` (`[6, c]`), a panel of 64 columns with their norms,
+/// and the rows' thresholds.
+struct Tile<'a> {
+    xr: &'a [f32],
     c: usize,
-    panel: &[f32],
-    norms: &[f32; PANEL],
-    thr: &[f32; TILE_ROWS],
-    vals: &mut [[f32; PANEL]; TILE_ROWS],
-) -> [u64; TILE_ROWS] {
-    assert!(xr.len() >= TILE_ROWS * c && panel.len() >= c * PANEL, "tile operands too short");
+    panel: &'a [f32],
+    norms: &'a [f32; PANEL],
+    thr: [f32; TILE_ROWS],
+}
+
+/// `vals[i][t] = |x_t|^2 - 2 <x_i, x_t>` for the tile's rows and columns; bit t of `masks[i]` says
+/// `vals[i][t] <= thr[i]`. A row's values are stored only when some bit is set.
+fn tile_masks(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64; TILE_ROWS] {
+    let c = tile.c;
+    assert!(tile.xr.len() >= TILE_ROWS * c && tile.panel.len() >= c * PANEL, "tile operands too short");
     #[cfg(target_arch = "x86_64")]
     {
-        // SAFETY: only reached through `element`, whose callers checked `available()` (AVX-512F);
-        // the operand lengths were asserted above.
-        unsafe { tile_masks_avx512(xr, c, panel, norms, thr, vals) }
+        // SAFETY: only reached through `element`, which asserts `available()` (AVX-512F); the
+        // operand lengths were asserted above.
+        unsafe { tile_masks_avx512(tile, vals) }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (norms, thr, vals);
+        let _ = vals;
         unreachable!("the fused kernel is x86-64 only")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn tile_masks_avx512(
-    xr: &[f32],
-    c: usize,
-    panel: &[f32],
-    norms: &[f32; PANEL],
-    thr: &[f32; TILE_ROWS],
-    vals: &mut [[f32; PANEL]; TILE_ROWS],
-) -> [u64; TILE_ROWS] {
+fn tile_masks_avx512(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64; TILE_ROWS] {
+    let Tile { xr, c, panel, norms, thr } = *tile;
     use std::arch::x86_64::*;
     const V: usize = PANEL / 16;
     let mut acc = [[_mm512_setzero_ps(); V]; TILE_ROWS];
