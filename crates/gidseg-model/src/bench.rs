@@ -21,6 +21,8 @@ pub struct NetBench {
     pub runs: usize,
     pub median_ms: f64,
     pub min_ms: f64,
+    /// Median milliseconds a run spent building the dynamic kNN graphs (summed over a batch's workers).
+    pub knn_ms: f64,
     /// Peak resident set size of the process over the measured runs, MiB (Linux; 0 elsewhere).
     pub peak_rss_mb: f64,
 }
@@ -68,11 +70,12 @@ pub fn bench_network(
     // Training steps run as training runs them (two or more samples: one a worker).
     let pools = crate::step::worker_pools(batch).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let mut times = Vec::with_capacity(runs);
+    let mut knn = Vec::with_capacity(runs);
     for r in 0..=runs {
         if r == 1 {
             reset_peak_rss();
         }
-        let t = Instant::now();
+        let (t, k0) = (Instant::now(), crate::graph::knn_build_time());
         if train {
             trainer.step_samples(&samples, scan.pim_dim(), scan.k, None, cfg.train.lr, &mut rng, &pools, &device)?;
         } else {
@@ -80,6 +83,7 @@ pub fn bench_network(
         }
         if r > 0 {
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            knn.push((crate::graph::knn_build_time() - k0).as_secs_f64() * 1e3);
         }
     }
     let min_ms = times.iter().copied().fold(f64::INFINITY, f64::min);
@@ -91,6 +95,7 @@ pub fn bench_network(
         runs,
         median_ms: gidseg_geom::bench::median(&mut times),
         min_ms,
+        knn_ms: gidseg_geom::bench::median(&mut knn),
         peak_rss_mb: peak_rss_mb(),
     })
 }

@@ -73,12 +73,14 @@ impl EdgeStack {
     pub fn forward(&self, points: &Tensor, batch: usize) -> Result<Vec<Tensor>> {
         let mut x = points.clone();
         let mut out = Vec::with_capacity(self.edge.len());
+        let mut prev: Option<Graph> = None;
         for (l, (conv, n)) in self.edge.iter().zip(&self.norm).enumerate() {
             // The first graph joins spatial neighbours (xyz only, as DGCNN): intensity differences
             // must not outweigh metres. Later graphs live in the learned feature space.
             let space = if l == 0 { x.narrow(1, 0, 3)? } else { x.clone() };
-            let graph = Graph::knn(&space.detach(), batch, self.m)?;
+            let graph = Graph::knn_seeded(&space.detach(), batch, self.m, prev.as_ref())?;
             x = norm(n, conv.forward(&x, &graph)?)?;
+            prev = Some(graph);
             out.push(x.clone());
         }
         Ok(out)

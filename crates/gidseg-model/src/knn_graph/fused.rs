@@ -1,22 +1,29 @@
-//! The fused kNN kernel for AVX-512 CPUs: Gram tiles computed in registers and tested against each
-//! row's running threshold before anything is stored.
+//! The fused kNN kernel for AVX-512 CPUs: Gram tiles computed in registers and tested against the
+//! running thresholds before anything is stored.
 //!
 //! Why: the sgemm-then-scan path repacks the whole feature matrix for every row block and writes
-//! and rereads every Gram value; here the columns are packed once per graph into panels of 64,
-//! a 6 x 64 tile of distances lives in 24 vector registers, and only the few values that can enter
-//! a row's m nearest leave them.
+//! and rereads every Gram value. Here the columns are packed once per graph into panels of 48, an
+//! 8 x 48 tile of dot products lives in 24 vector registers, and only the few values that can
+//! enter a row's m nearest leave them. Two schedules:
+//! - without a seed graph, [`element_rows`]: each block of 48 rows against every panel, its own
+//!   (near in voxel order, so it tightens the thresholds) first; one selection a row.
+//! - with one (the previous layer's graph, whose neighbours give near-final thresholds from the
+//!   start), [`element_symmetric`]: the Gram matrix is symmetric, so only the tiles on and above the
+//!   diagonal are computed, and each off-diagonal tile feeds both its rows (candidates: the panel's
+//!   columns) and its columns (candidates: the tile's rows): half the arithmetic. Workers take
+//!   interleaved row blocks, each with its own selection for every row, merged at the end. With
+//!   loose thresholds the split selections keep too many candidates, hence the first schedule.
+//!
+//! Both exact: every selection keeps all its candidates that can be among the row's m nearest
+//! (see [`TopM`]), so the graph does not depend on the schedule, the seed or the worker count.
 
 use super::{TopM, row_norms};
 use rayon::prelude::*;
 
-/// Rows of a register tile (6 rows x 4 vectors of 16 columns: 24 accumulators of 32 registers).
+/// Rows of a register tile (8 rows x 3 vectors of 16 columns: 24 accumulators of 32 registers).
 const TILE_ROWS: usize = 6;
-/// Columns of a packed panel.
-const PANEL: usize = 64;
-/// Rows a task keeps in flight: each panel (c x 64 floats, 32 KiB at c = 128) is loaded into L1
-/// once and used by all of them.
-const TASK_ROWS: usize = 8 * TILE_ROWS;
-
+/// Columns of a packed panel, and rows of a block (so that blocks and panels pair up).
+const PANEL: usize = 48;
 /// Whether this CPU runs the fused kernel.
 pub(super) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -50,148 +57,291 @@ fn dist(x: &[f32], norms: &[f32], c: usize, i: usize, j: usize) -> f32 {
     norms[j] - 2.0 * super::dot(&x[i * c..(i + 1) * c], &x[j * c..(j + 1) * c])
 }
 
-/// The graph of one batch element (`x`: `[n, c]`) into `out` (`[n, m]`, indices plus `offset`).
-/// The caller has checked [`available`].
-pub(super) fn element(x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32]) {
+/// Row i's starting threshold: the largest distance to its `seed` neighbours (indices plus
+/// `offset`) or, without a seed, to its index neighbours (callers keep points in voxel order, so
+/// points close in index are mostly close in space). Any m distinct candidates bound the m-th
+/// distance; repeats in a bad seed only make the bound too tight, which `TopM::finish` detects.
+#[allow(clippy::too_many_arguments)]
+fn start_threshold(
+    x: &[f32],
+    norms: &[f32],
+    n: usize,
+    c: usize,
+    m: usize,
+    offset: u32,
+    seed: Option<&[u32]>,
+    i: usize,
+) -> f32 {
+    let (mut thr, mut scale) = (f32::NEG_INFINITY, norms[i]);
+    let mut visit = |j: usize| {
+        thr = thr.max(dist(x, norms, c, i, j));
+        scale = scale.max(norms[j]);
+    };
+    match seed {
+        Some(sd) => sd[i * m..(i + 1) * m].iter().for_each(|&j| visit((j - offset) as usize)),
+        None => {
+            let s = i.saturating_sub(m / 2).min(n - m);
+            (s..s + m).for_each(visit)
+        }
+    }
+    // The kernel rounds differently (FMA, another order): a margin well above that rounding
+    // keeps the m seeds themselves from falling out, which would force the whole-row fallback.
+    thr + 1e-4 * (norms[i] + scale)
+}
+
+/// One selection a threshold, each buffer starting with room for `cap` candidates.
+fn selections(thresholds: impl Iterator<Item = f32>, m: usize, cap: usize) -> Vec<TopM> {
+    thresholds
+        .map(|t| {
+            let mut top = TopM::with_capacity(m, cap);
+            top.start(t);
+            top
+        })
+        .collect()
+}
+
+/// The graph of one batch element (`x`: `[n, c]`) into `out` (`[n, m]`, indices plus `offset`),
+/// each row block against every panel.
+pub(super) fn element_rows(x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32]) {
     assert!(available(), "the fused kNN kernel needs AVX-512F");
     let norms = row_norms(x, c);
     let (packed, pnorms) = pack(x, &norms, n, c);
-    out.par_chunks_mut(TASK_ROWS * m).enumerate().for_each_init(
-        || Task::new(m, c),
-        |task, (t, rows_out)| {
-            let r0 = t * TASK_ROWS;
-            let rows = rows_out.len() / m;
-            task.run(x, &norms, &packed, &pnorms, n, c, m, r0, rows);
-            for (r, o) in rows_out.chunks_exact_mut(m).enumerate() {
-                task.tops[r].finish(|j| dist(x, &norms, c, r0 + r, j), n, o, offset);
+    let blocks = n.div_ceil(PANEL);
+    out.par_chunks_mut(PANEL * m).enumerate().for_each_init(
+        || (Scratch::new(c), selections(std::iter::repeat_n(f32::INFINITY, PANEL), m, 4 * m + PANEL)),
+        |(scratch, tops), (block, o)| {
+            let r0 = block * PANEL;
+            let tops = &mut tops[..o.len() / m];
+            for (r, top) in tops.iter_mut().enumerate() {
+                top.start(start_threshold(x, &norms, n, c, m, offset, None, r0 + r));
+            }
+            scratch.load_block(x, &norms, n, c, block);
+            scratch.tiles(&packed, &pnorms, n, c, block, block, tops, None);
+            for top in tops.iter_mut() {
+                top.compact();
+            }
+            for p in (0..blocks).filter(|&p| p != block) {
+                scratch.tiles(&packed, &pnorms, n, c, block, p, tops, None);
+            }
+            for (r, (o, top)) in o.chunks_exact_mut(m).zip(tops.iter_mut()).enumerate() {
+                top.finish(|j| dist(x, &norms, c, r0 + r, j), n, o, offset);
             }
         },
     );
 }
 
-/// A task's rows in flight: their features (padded to whole tiles) and selections.
-struct Task {
-    xr: Vec<f32>,
-    tops: Vec<TopM>,
-    vals: [[f32; PANEL]; TILE_ROWS],
+/// The graph of one batch element (`x`: `[n, c]`) into `out` (`[n, m]`, indices plus `offset`)
+/// over the tiles on and above the diagonal, thresholds started from `seed` (`[n, m]`, indices
+/// plus `offset`, checked by the caller).
+pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32], seed: &[u32]) {
+    assert!(available(), "the fused kNN kernel needs AVX-512F");
+    let norms = row_norms(x, c);
+    let (packed, pnorms) = pack(x, &norms, n, c);
+    let blocks = n.div_ceil(PANEL);
+    let seeds: Vec<f32> =
+        (0..n).into_par_iter().map(|i| start_threshold(x, &norms, n, c, m, offset, Some(seed), i)).collect();
+    // Phase 1, the diagonal tiles (each block against its own columns): near in space, they give
+    // every row a threshold close to its final one before the long stretch.
+    // A worker's selection of a row mostly holds a few candidates: small buffers that grow on demand
+    // keep the n selections a worker holds from costing n full buffers.
+    let mut diag = selections(seeds.into_iter(), m, 2 * m);
+    diag.par_chunks_mut(PANEL).enumerate().for_each_init(
+        || Scratch::new(c),
+        |scratch, (block, tops)| {
+            scratch.load_block(x, &norms, n, c, block);
+            scratch.tiles(&packed, &pnorms, n, c, block, block, tops, None);
+            for top in tops.iter_mut() {
+                top.compact();
+            }
+        },
+    );
+    // Phase 2, the tiles above the diagonal, each feeding its rows and (transposed) its columns.
+    let workers = rayon::current_num_threads().clamp(1, blocks);
+    let selections: Vec<Vec<TopM>> = (0..workers)
+        .into_par_iter()
+        .map(|w| {
+            let mut tops = selections(diag.iter().map(|d| d.thr), m, 0);
+            let mut scratch = Scratch::new(c);
+            // Block I holds blocks - I - 1 tiles; interleaving gives the workers nearly equal shares.
+            for block in (w..blocks).step_by(workers) {
+                scratch.load_block(x, &norms, n, c, block);
+                for p in block + 1..blocks {
+                    let (lo, hi) = tops.split_at_mut(p * PANEL);
+                    let rows = &mut lo[block * PANEL..(block * PANEL + PANEL).min(n)];
+                    let cols = &mut hi[..PANEL.min(n - p * PANEL)];
+                    scratch.tiles(&packed, &pnorms, n, c, block, p, rows, Some(cols));
+                }
+            }
+            tops
+        })
+        .collect();
+    out.par_chunks_mut(m).zip(diag.par_iter_mut()).enumerate().for_each(|(r, (o, top))| {
+        for other in &selections {
+            top.absorb(&other[r]);
+        }
+        top.finish(|j| dist(x, &norms, c, r, j), n, o, offset);
+    });
 }
 
-impl Task {
-    fn new(m: usize, c: usize) -> Self {
-        Task { xr: vec![0f32; TASK_ROWS * c], tops: vec![TopM::new(m); TASK_ROWS], vals: [[0f32; PANEL]; TILE_ROWS] }
+/// A block's rows (features padded to whole tiles, norms) and the tile outputs.
+struct Scratch {
+    xr: Vec<f32>,
+    rn: [f32; PANEL],
+    rows: usize,
+    row_vals: [[f32; PANEL]; TILE_ROWS],
+    col_vals: [[f32; PANEL]; TILE_ROWS],
+}
+
+impl Scratch {
+    fn new(c: usize) -> Self {
+        Scratch {
+            xr: vec![0f32; PANEL * c],
+            rn: [f32::INFINITY; PANEL],
+            rows: 0,
+            row_vals: [[0f32; PANEL]; TILE_ROWS],
+            col_vals: [[0f32; PANEL]; TILE_ROWS],
+        }
     }
 
+    /// Rows of `block`; rows past the end are zero with infinite norms, so they rank nowhere.
+    fn load_block(&mut self, x: &[f32], norms: &[f32], n: usize, c: usize, block: usize) {
+        let r0 = block * PANEL;
+        self.rows = PANEL.min(n - r0);
+        self.xr.fill(0.0);
+        self.xr[..self.rows * c].copy_from_slice(&x[r0 * c..(r0 + self.rows) * c]);
+        self.rn = [f32::INFINITY; PANEL];
+        self.rn[..self.rows].copy_from_slice(&norms[r0..r0 + self.rows]);
+    }
+
+    /// The tiles of the loaded block against panel `p`: candidates for the block's rows
+    /// (`row_tops`), and with `col_tops` (off the diagonal) for the panel's columns too.
     #[allow(clippy::too_many_arguments)]
-    fn run(
+    fn tiles(
         &mut self,
-        x: &[f32],
-        norms: &[f32],
         packed: &[f32],
         pnorms: &[f32],
         n: usize,
         c: usize,
-        m: usize,
-        r0: usize,
-        rows: usize,
+        block: usize,
+        p: usize,
+        row_tops: &mut [TopM],
+        mut col_tops: Option<&mut [TopM]>,
     ) {
-        let tiles = rows.div_ceil(TILE_ROWS);
-        for r in 0..tiles * TILE_ROWS {
-            // Rows past the end repeat the last one; their results are dropped.
-            let src = (r0 + r).min(n - 1);
-            self.xr[r * c..(r + 1) * c].copy_from_slice(&x[src * c..(src + 1) * c]);
-        }
-        // Start each row's threshold from its index neighbours: callers keep points in voxel order,
-        // so points close in index are mostly close in space, and any m of them bound the m-th distance.
-        for (r, top) in self.tops.iter_mut().enumerate().take(rows) {
-            let i = r0 + r;
-            let s = i.saturating_sub(m / 2).min(n - m);
-            let (mut thr, mut scale) = (f32::NEG_INFINITY, norms[i]);
-            for j in s..s + m {
-                thr = thr.max(dist(x, norms, c, i, j));
-                scale = scale.max(norms[j]);
+        let (r0, c0, rows) = (block * PANEL, p * PANEL, self.rows);
+        let cols = PANEL.min(n - c0);
+        let panel = &packed[p * c * PANEL..(p + 1) * c * PANEL];
+        let pn: &[f32; PANEL] = pnorms[p * PANEL..(p + 1) * PANEL].try_into().expect("panel norms");
+        let mut col_thr = [f32::NEG_INFINITY; PANEL];
+        if let Some(ct) = col_tops.as_deref() {
+            for (t, top) in ct.iter().enumerate() {
+                col_thr[t] = top.thr;
             }
-            // The kernel rounds differently (FMA, another order): a margin well above that rounding
-            // keeps the m seeds themselves from falling out, which would force the whole-row fallback.
-            top.start(thr + 1e-4 * (norms[i] + scale));
         }
-        // The panels holding the task's own rows first (the same voxel-order argument): after
-        // them, a compaction leaves each row a threshold near its final one for the other panels.
-        let panels = packed.len() / (c * PANEL);
-        let own = r0 / PANEL..=((r0 + rows - 1) / PANEL).min(panels - 1);
-        let order = own.clone().chain((0..panels).filter(|p| !own.contains(p)));
-        for (step, p) in order.enumerate() {
-            if step == own.clone().count() {
-                for top in self.tops.iter_mut().take(rows) {
-                    top.compact();
-                }
+        for base in (0..rows).step_by(TILE_ROWS) {
+            let mut row_thr = [f32::NEG_INFINITY; TILE_ROWS];
+            let mut row_norms = [f32::INFINITY; TILE_ROWS];
+            for i in 0..TILE_ROWS.min(rows - base) {
+                row_thr[i] = row_tops[base + i].thr;
+                row_norms[i] = self.rn[base + i];
             }
-            let panel = &packed[p * c * PANEL..(p + 1) * c * PANEL];
-            let pn: &[f32; PANEL] = pnorms[p * PANEL..(p + 1) * PANEL].try_into().expect("panel norms");
-            for tile in 0..tiles {
-                let base = tile * TILE_ROWS;
-                let mut thr = [f32::NEG_INFINITY; TILE_ROWS];
-                for (i, t) in thr.iter_mut().enumerate() {
-                    if base + i < rows {
-                        *t = self.tops[base + i].thr;
-                    }
-                }
-                let xr = &self.xr[base * c..(base + TILE_ROWS) * c];
-                let masks = tile_masks(&Tile { xr, c, panel, norms: pn, thr }, &mut self.vals);
-                for (i, &mask) in masks.iter().enumerate() {
-                    if mask == 0 || base + i >= rows {
-                        continue;
-                    }
-                    let top = &mut self.tops[base + i];
-                    let mut mask = mask;
-                    while mask != 0 {
-                        let t = mask.trailing_zeros() as usize;
-                        mask &= mask - 1;
-                        let j = p * PANEL + t;
-                        if j < n {
-                            top.push(self.vals[i][t], j as u32);
+            let operands = Tile {
+                xr: &self.xr[base * c..(base + TILE_ROWS) * c],
+                c,
+                panel,
+                col_norms: pn,
+                row_norms,
+                row_thr,
+                col_thr: col_tops.is_some().then_some(&col_thr),
+            };
+            let (row_masks, col_masks) = tile_masks(&operands, &mut self.row_vals, &mut self.col_vals);
+            for (i, &mask) in row_masks.iter().enumerate().take(rows - base) {
+                if mask != 0 {
+                    let top = &mut row_tops[base + i];
+                    for_bits(mask, |t| {
+                        if t < cols {
+                            top.push(self.row_vals[i][t], (c0 + t) as u32);
                         }
-                    }
+                    });
                     top.compact_if_full();
                 }
             }
+            let Some(ct) = col_tops.as_deref_mut() else { continue };
+            let touched = col_masks.iter().take(rows - base).fold(0u64, |a, &b| a | b);
+            if touched == 0 {
+                continue;
+            }
+            for (i, &mask) in col_masks.iter().enumerate().take(rows - base) {
+                for_bits(mask, |t| {
+                    if t < cols {
+                        ct[t].push(self.col_vals[i][t], (r0 + base + i) as u32);
+                    }
+                });
+            }
+            for_bits(touched, |t| {
+                if t < cols {
+                    ct[t].compact_if_full();
+                    col_thr[t] = ct[t].thr;
+                }
+            });
         }
     }
 }
 
-/// One 6 x 64 tile's operands: the rows `xr` (`[6, c]`), a panel of 64 columns with their norms,
-/// and the rows' thresholds.
+/// Calls `f` with the index of every set bit of `mask`, lowest first.
+#[inline(always)]
+fn for_bits(mut mask: u64, mut f: impl FnMut(usize)) {
+    while mask != 0 {
+        f(mask.trailing_zeros() as usize);
+        mask &= mask - 1;
+    }
+}
+
+/// One 8 x 48 tile's operands: the rows `xr` (`[8, c]`) with their norms and thresholds, and a
+/// panel of 48 columns with theirs (`col_thr`: None on the diagonal, where only rows select).
 struct Tile<'a> {
     xr: &'a [f32],
     c: usize,
     panel: &'a [f32],
-    norms: &'a [f32; PANEL],
-    thr: [f32; TILE_ROWS],
+    col_norms: &'a [f32; PANEL],
+    row_norms: [f32; TILE_ROWS],
+    row_thr: [f32; TILE_ROWS],
+    col_thr: Option<&'a [f32; PANEL]>,
 }
 
-/// `vals[i][t] = |x_t|^2 - 2 <x_i, x_t>` for the tile's rows and columns; bit t of `masks[i]` says
-/// `vals[i][t] <= thr[i]`. A row's values are stored only when some bit is set.
-fn tile_masks(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64; TILE_ROWS] {
+/// With `g = <x_i, x_t>` for the tile's rows i and columns t: `row_vals[i][t] = |x_t|^2 - 2 g`
+/// (row i's distance to column t), bit t of `row_masks[i]` set where it is at most `row_thr[i]`;
+/// and, off the diagonal, `col_vals[i][t] = |x_i|^2 - 2 g` (column t's distance to row i), bit t
+/// of `col_masks[i]` set where it is at most `col_thr[t]`. Values are stored only under a set bit's row.
+fn tile_masks(
+    tile: &Tile,
+    row_vals: &mut [[f32; PANEL]; TILE_ROWS],
+    col_vals: &mut [[f32; PANEL]; TILE_ROWS],
+) -> ([u64; TILE_ROWS], [u64; TILE_ROWS]) {
     let c = tile.c;
     assert!(tile.xr.len() >= TILE_ROWS * c && tile.panel.len() >= c * PANEL, "tile operands too short");
     #[cfg(target_arch = "x86_64")]
     {
         // SAFETY: only reached through `element`, which asserts `available()` (AVX-512F); the
         // operand lengths were asserted above.
-        unsafe { tile_masks_avx512(tile, vals) }
+        unsafe { tile_masks_avx512(tile, row_vals, col_vals) }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = vals;
+        let _ = (row_vals, col_vals);
         unreachable!("the fused kernel is x86-64 only")
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-fn tile_masks_avx512(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64; TILE_ROWS] {
-    let Tile { xr, c, panel, norms, thr } = *tile;
+fn tile_masks_avx512(
+    tile: &Tile,
+    row_vals: &mut [[f32; PANEL]; TILE_ROWS],
+    col_vals: &mut [[f32; PANEL]; TILE_ROWS],
+) -> ([u64; TILE_ROWS], [u64; TILE_ROWS]) {
     use std::arch::x86_64::*;
     const V: usize = PANEL / 16;
+    let Tile { xr, c, panel, col_norms, row_norms, row_thr, col_thr } = *tile;
     let mut acc = [[_mm512_setzero_ps(); V]; TILE_ROWS];
     let (xp, pp) = (xr.as_ptr(), panel.as_ptr());
     for k in 0..c {
@@ -209,14 +359,24 @@ fn tile_masks_avx512(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64;
         }
     }
     let minus_two = _mm512_set1_ps(-2.0);
-    let mut nv = [_mm512_setzero_ps(); V];
-    for (q, nq) in nv.iter_mut().enumerate() {
-        // SAFETY: q * 16 + 16 <= PANEL = norms.len().
-        *nq = unsafe { _mm512_loadu_ps(norms.as_ptr().add(q * 16)) };
-    }
-    let mut masks = [0u64; TILE_ROWS];
+    let load = |v: &[f32; PANEL]| -> [__m512; V] {
+        let mut out = [_mm512_setzero_ps(); V];
+        for (q, o) in out.iter_mut().enumerate() {
+            // SAFETY: q * 16 + 16 <= PANEL = v.len().
+            *o = unsafe { _mm512_loadu_ps(v.as_ptr().add(q * 16)) };
+        }
+        out
+    };
+    let store = |dst: &mut [f32; PANEL], v: &[__m512; V]| {
+        for (q, &vq) in v.iter().enumerate() {
+            // SAFETY: q * 16 + 16 <= PANEL = dst.len().
+            unsafe { _mm512_storeu_ps(dst.as_mut_ptr().add(q * 16), vq) };
+        }
+    };
+    let nv = load(col_norms);
+    let mut row_masks = [0u64; TILE_ROWS];
     for i in 0..TILE_ROWS {
-        let t = _mm512_set1_ps(thr[i]);
+        let t = _mm512_set1_ps(row_thr[i]);
         let mut v = [_mm512_setzero_ps(); V];
         let mut mask = 0u64;
         for q in 0..V {
@@ -224,12 +384,26 @@ fn tile_masks_avx512(tile: &Tile, vals: &mut [[f32; PANEL]; TILE_ROWS]) -> [u64;
             mask |= (_mm512_cmp_ps_mask::<_CMP_LE_OQ>(v[q], t) as u64) << (16 * q);
         }
         if mask != 0 {
-            for (q, &vq) in v.iter().enumerate() {
-                // SAFETY: q * 16 + 16 <= PANEL = vals[i].len().
-                unsafe { _mm512_storeu_ps(vals[i].as_mut_ptr().add(q * 16), vq) };
-            }
+            store(&mut row_vals[i], &v);
         }
-        masks[i] = mask;
+        row_masks[i] = mask;
     }
-    masks
+    let mut col_masks = [0u64; TILE_ROWS];
+    if let Some(col_thr) = col_thr {
+        let ct = load(col_thr);
+        for i in 0..TILE_ROWS {
+            let ni = _mm512_set1_ps(row_norms[i]);
+            let mut v = [_mm512_setzero_ps(); V];
+            let mut mask = 0u64;
+            for q in 0..V {
+                v[q] = _mm512_fmadd_ps(acc[i][q], minus_two, ni);
+                mask |= (_mm512_cmp_ps_mask::<_CMP_LE_OQ>(v[q], ct[q]) as u64) << (16 * q);
+            }
+            if mask != 0 {
+                store(&mut col_vals[i], &v);
+            }
+            col_masks[i] = mask;
+        }
+    }
+    (row_masks, col_masks)
 }

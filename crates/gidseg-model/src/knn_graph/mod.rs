@@ -19,19 +19,35 @@ const ROW_BLOCK: usize = 64;
 /// `[batch, n, c]` in `x`. Returns `[batch, n, m]` neighbour indices into the flattened
 /// `[batch * n]` points (element b's lie in `b*n .. (b+1)*n`), nearest first, ties to the lower index.
 pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
-    if fused::available() { knn_graph_fused(x, batch, n, c, m) } else { knn_graph_gemm(x, batch, n, c, m) }
+    knn_graph_seeded(x, batch, n, c, m, None)
 }
 
-/// [`knn_graph`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
-pub fn knn_graph_fused(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+/// [`knn_graph`], with a hint: `seed` (`[batch, n, m]`, like the output), another graph of the same
+/// points, e.g. the previous EdgeConv layer's. Its neighbours of a row are likely near in the new
+/// features too, so they start the row's threshold (fewer candidates kept). The result does not
+/// depend on the hint; a seed of the wrong shape or with indices out of range is ignored.
+pub fn knn_graph_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
+    if fused::available() { knn_graph_fused(x, batch, n, c, m, seed) } else { knn_graph_gemm(x, batch, n, c, m) }
+}
+
+/// [`knn_graph_seeded`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
+pub fn knn_graph_fused(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
     check_shapes(x, batch, n, c, m);
     if !fused::available() {
         return knn_graph_gemm(x, batch, n, c, m);
     }
+    let seed = seed.filter(|s| {
+        s.len() == batch * n * m
+            && s.chunks_exact(n * m).enumerate().all(|(b, e)| e.iter().all(|&j| j as usize / n == b))
+    });
     let mut out = vec![0u32; batch * n * m];
     out.par_chunks_mut(n * m).enumerate().for_each(|(b, elem_out)| {
         let xb = &x[b * n * c..(b + 1) * n * c];
-        fused::element(xb, n, c, m, (b * n) as u32, elem_out);
+        let sb = seed.map(|s| &s[b * n * m..(b + 1) * n * m]);
+        match sb {
+            Some(sb) => fused::element_symmetric(xb, n, c, m, (b * n) as u32, elem_out, sb),
+            None => fused::element_rows(xb, n, c, m, (b * n) as u32, elem_out),
+        }
     });
     out
 }
@@ -141,19 +157,36 @@ struct TopM {
     j: Vec<u32>,
     /// The current threshold: a candidate at or below it is appended.
     thr: f32,
-    buf: Vec<(f32, u32)>,
+    /// Candidates as [`key`]s: one integer compare orders them by (distance, index).
+    buf: Vec<u64>,
 }
 
 /// Buffer capacity, in multiples of m: larger compacts less often but holds more losers.
 const BUFFER_FACTOR: usize = 4;
 
-fn by_distance_then_index(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
-    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
+/// A candidate as one integer ordered like (distance by `f32::total_cmp`, then index).
+#[inline(always)]
+fn key(d: f32, j: u32) -> u64 {
+    let b = d.to_bits();
+    let ordered = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+    (ordered as u64) << 32 | j as u64
+}
+
+/// The distance of a [`key`].
+#[inline(always)]
+fn key_distance(k: u64) -> f32 {
+    let u = (k >> 32) as u32;
+    f32::from_bits(if u >> 31 == 1 { u & 0x7fff_ffff } else { !u })
 }
 
 impl TopM {
     fn new(m: usize) -> Self {
-        TopM { m, j: Vec::with_capacity(m), thr: f32::INFINITY, buf: Vec::with_capacity(BUFFER_FACTOR * m + 64) }
+        Self::with_capacity(m, BUFFER_FACTOR * m + 64)
+    }
+
+    /// A selection whose buffer starts with room for `cap` candidates (it grows when needed).
+    fn with_capacity(m: usize, cap: usize) -> Self {
+        TopM { m, j: Vec::new(), thr: f32::INFINITY, buf: Vec::with_capacity(cap) }
     }
 
     /// Starts a row with the threshold `thr` (the largest distance of any m distinct candidates).
@@ -166,7 +199,7 @@ impl TopM {
     /// Appends a candidate already known to be at or below the threshold; compacts when full.
     #[inline(always)]
     fn push(&mut self, d: f32, j: u32) {
-        self.buf.push((d, j));
+        self.buf.push(key(d, j));
     }
 
     /// Compacts when the buffer is full: keeps the m smallest and tightens the threshold.
@@ -180,12 +213,18 @@ impl TopM {
     fn compact(&mut self) {
         let m = self.m;
         if self.buf.len() > m {
-            self.buf.select_nth_unstable_by(m - 1, by_distance_then_index);
+            self.buf.select_nth_unstable(m - 1);
             self.buf.truncate(m);
         }
         if self.buf.len() == m {
-            self.thr = self.buf.iter().fold(f32::NEG_INFINITY, |t, e| t.max(e.0));
+            self.thr = key_distance(*self.buf.iter().max().expect("m >= 1"));
         }
+    }
+
+    /// Takes over another selection's candidates for the same row (both exact for their columns).
+    fn absorb(&mut self, other: &TopM) {
+        self.buf.extend_from_slice(&other.buf);
+        self.compact_if_full();
     }
 
     /// Ends the row: writes the m nearest, nearest first, into `out` (plus `offset`). Where fewer
@@ -195,12 +234,12 @@ impl TopM {
         let m = self.m;
         if self.buf.len() < m {
             self.buf.clear();
-            self.buf.extend((0..n).map(|j| (dist(j), j as u32)));
+            self.buf.extend((0..n).map(|j| key(dist(j), j as u32)));
         }
         self.compact();
-        self.buf.sort_unstable_by(by_distance_then_index);
+        self.buf.sort_unstable();
         self.j.clear();
-        self.j.extend(self.buf.iter().map(|e| e.1));
+        self.j.extend(self.buf.iter().map(|&k| k as u32));
         for (o, &j) in out.iter_mut().zip(&self.j) {
             *o = j + offset;
         }
@@ -289,12 +328,20 @@ mod tests {
     }
 
     type GraphFn = fn(&[f32], usize, usize, usize, usize) -> Vec<u32>;
-    const PATHS: [(&str, GraphFn); 2] = [("fused", knn_graph_fused), ("gemm", knn_graph_gemm)];
+    fn fused_unseeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+        knn_graph_fused(x, batch, n, c, m, None)
+    }
+    /// The symmetric schedule, seeded with the sgemm path's graph of the same features.
+    fn fused_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
+        knn_graph_fused(x, batch, n, c, m, Some(&knn_graph_gemm(x, batch, n, c, m)))
+    }
+    const PATHS: [(&str, GraphFn); 3] =
+        [("fused", fused_unseeded), ("fused-seeded", fused_seeded), ("gemm", knn_graph_gemm)];
 
-    /// Both fast paths' neighbours must be as near as brute force's, up to f32 rounding of the
+    /// Every fast path's neighbours must be as near as brute force's, up to f32 rounding of the
     /// Gram-matrix form (an exact index match would fail on near-ties, which are legitimate). The
-    /// sizes cross the fused kernel's tile (6), panel (64) and task (48 rows) boundaries; random
-    /// rows defeat the index-neighbour seeds, so the buffers compact many times.
+    /// sizes cross the fused kernel's tile (8 rows) and panel / block (48) boundaries, with one
+    /// block and several; random rows defeat the index-neighbour seeds, so the buffers compact many times.
     #[test]
     fn matches_brute_force_on_random_features() {
         for ((batch, n, c, m), (name, path)) in
@@ -332,6 +379,42 @@ mod tests {
         let x: Vec<f32> = (0..n).flat_map(|i| [(i % 10) as f32, (i / 10) as f32, ((i * 7) % 3) as f32]).collect();
         for (name, path) in PATHS {
             assert_eq!(path(&x, 1, n, 3, 9), knn_graph_brute_force(&x, 1, n, 3, 9), "{name}");
+        }
+    }
+
+    /// The seed only starts the thresholds: a good one (the graph of nearby features), a bad one
+    /// (random rows, repeated indices) and one out of range all give the unseeded graph exactly,
+    /// and so do other worker counts.
+    #[test]
+    fn the_seed_and_the_worker_count_do_not_change_the_graph() {
+        let (batch, n, c, m) = (2, 300, 16, 20);
+        let x = random_features(batch, n, c, 11);
+        let plain = knn_graph_fused(&x, batch, n, c, m, None);
+        let nearby: Vec<f32> = x.iter().enumerate().map(|(i, v)| v + 0.05 * ((i * 7919) % 13) as f32 / 13.0).collect();
+        let good = knn_graph_fused(&nearby, batch, n, c, m, None);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let bad: Vec<u32> = (0..batch * n * m).map(|i| (i / (n * m) * n) as u32 + rng.random_range(0..3)).collect();
+        let out_of_range = vec![u32::MAX; batch * n * m];
+        for seed in [&good, &bad, &out_of_range] {
+            assert_eq!(knn_graph_fused(&x, batch, n, c, m, Some(seed)), plain);
+        }
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            assert_eq!(pool.install(|| knn_graph_fused(&x, batch, n, c, m, Some(&good))), plain, "{threads} threads");
+        }
+    }
+
+    #[test]
+    fn keys_order_like_total_cmp_then_index() {
+        let ds = [f32::NEG_INFINITY, -3.5, -1e-30, -0.0, 0.0, 1e-30, 2.0, 7.25, f32::INFINITY, f32::NAN];
+        for &a in &ds {
+            assert!(key_distance(key(a, 9)).total_cmp(&a).is_eq(), "{a} round trip");
+            for &b in &ds {
+                for (i, j) in [(1u32, 2u32), (2, 1), (5, 5)] {
+                    let want = a.total_cmp(&b).then(i.cmp(&j));
+                    assert_eq!(key(a, i).cmp(&key(b, j)), want, "({a}, {i}) vs ({b}, {j})");
+                }
+            }
         }
     }
 

@@ -127,8 +127,8 @@ pub struct NetBenchArgs {
     /// Threads (default: every core).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Timed runs after one warm-up.
-    #[arg(long, default_value_t = 10)]
+    /// Timed runs after one warm-up (at least 1).
+    #[arg(long, default_value_t = 10, value_parser = clap::builder::TypedValueParser::map(clap::value_parser!(u64).range(1..), |v| v as usize))]
     pub runs: usize,
     /// Run config (TOML); default: the paper's network.
     #[arg(long)]
@@ -162,8 +162,8 @@ fn network(args: NetBenchArgs, train: bool) -> Result<()> {
         println!("{}", serde_json::to_string(&r)?);
     } else {
         println!(
-            "{} at N_v = {}, batch {}, {} threads: median {:.1} ms (min {:.1}) over {} runs, peak RSS {:.0} MiB",
-            r.what, r.n_v, r.batch, r.threads, r.median_ms, r.min_ms, r.runs, r.peak_rss_mb
+            "{} at N_v = {}, batch {}, {} threads: median {:.1} ms (min {:.1}; kNN graphs {:.1}) over {} runs, peak RSS {:.0} MiB",
+            r.what, r.n_v, r.batch, r.threads, r.median_ms, r.min_ms, r.knn_ms, r.runs, r.peak_rss_mb
         );
     }
     Ok(())
