@@ -6,7 +6,7 @@
 //! fused gather-max replace an n*m x 2c one. No normalisation sits between the linear map and the
 //! max, which keeps this identity exact.
 
-use crate::gather_max::gather_max;
+use crate::gather_max::gather_max_add_leaky;
 use crate::graph::Graph;
 use crate::params::Params;
 use candle_core::{Result, Tensor};
@@ -36,7 +36,7 @@ impl EdgeConv {
     pub fn forward(&self, x: &Tensor, graph: &Graph) -> Result<Tensor> {
         let a = x.matmul(&self.phi.t()?)?;
         let b = x.matmul(&(&self.omega - &self.phi)?.t()?)?.broadcast_add(&self.bias)?;
-        crate::activation::leaky_relu(&(gather_max(&a, graph)? + b)?, self.slope)
+        gather_max_add_leaky(&a, &b, graph, self.slope)
     }
 
     /// The textbook form: gather `[rows, m, 2 in]` edge features, one linear map, max over m.

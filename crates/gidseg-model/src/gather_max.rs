@@ -132,3 +132,119 @@ pub fn gather_max_unfused(a: &Tensor, graph: &Graph) -> Result<Tensor> {
     let idx = graph.index_tensor(a.device())?;
     a.index_select(&idx, 0)?.reshape((graph.rows(), graph.m, c))?.max(1)
 }
+
+/// EdgeConv's whole tail as one op: `out[i, c] = LeakyReLU(max_j a[graph(i, j), c] + b[i, c])`.
+/// Why: as three ops (gather-max, add, LeakyReLU) it keeps two more `[rows, c]` tensors alive for
+/// the backward pass and makes two more passes each way; fused, backward is one pass over the output
+/// gradient (LeakyReLU with a slope >= 0 keeps the sign, so the output alone says which side each
+/// element was on). Elsewhere than on the CPU, or for a negative slope, the three ops.
+pub fn gather_max_add_leaky(a: &Tensor, b: &Tensor, graph: &Graph, slope: f64) -> Result<Tensor> {
+    if a.device().is_cpu() && slope >= 0.0 {
+        let op = EdgeTail { idx: graph.idx.clone(), m: graph.m, slope, argmax: Mutex::new(Vec::new()) };
+        a.contiguous()?.apply_op2(&b.contiguous()?, op)
+    } else {
+        crate::activation::leaky_relu(&(gather_max(a, graph)? + b)?, slope)
+    }
+}
+
+struct EdgeTail {
+    idx: Arc<Vec<u32>>,
+    m: usize,
+    slope: f64,
+    /// Winning source row of every output element, `[rows, c]`, filled by the forward pass.
+    argmax: Mutex<Vec<u32>>,
+}
+
+fn tail_forward<T: WithDType>(
+    a: &[T],
+    b: &[T],
+    c: usize,
+    tail: &EdgeTail,
+    argmax: &mut Vec<u32>,
+    max_rows: RowKernel<T>,
+) -> Vec<T> {
+    let mut out = forward_typed(a, c, &tail.idx, tail.m, argmax, max_rows);
+    let slope = T::from_f64(tail.slope);
+    out.par_chunks_mut(c).zip(b.par_chunks(c)).for_each(|(o, b)| {
+        for (o, &b) in o.iter_mut().zip(b) {
+            let pre = *o + b;
+            *o = if pre > T::zero() { pre } else { slope * pre };
+        }
+    });
+    out
+}
+
+impl candle_core::CustomOp2 for EdgeTail {
+    fn name(&self) -> &'static str {
+        "gather-max-add-leaky"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (src_rows, c) = l1.shape().dims2()?;
+        let rows = self.idx.len() / self.m;
+        if l2.shape().dims2()? != (rows, c) {
+            bail!("{}: b is {:?}, expected ({rows}, {c})", self.name(), l2.shape());
+        }
+        let (Some((s1a, s1b)), Some((s2a, s2b))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            bail!("{} needs contiguous inputs", self.name())
+        };
+        if let Some(&bad) = self.idx.iter().find(|&&j| j as usize >= src_rows) {
+            bail!("{}: neighbour index {bad} out of range for {src_rows} rows", self.name());
+        }
+        let mut argmax = self.argmax.lock().expect("argmax lock");
+        let out = match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                CpuStorage::F32(tail_forward(&a[s1a..s1b], &b[s2a..s2b], c, self, &mut argmax, max_rows_f32))
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                CpuStorage::F64(tail_forward(&a[s1a..s1b], &b[s2a..s2b], c, self, &mut argmax, max_rows_generic::<f64>))
+            }
+            _ => bail!("{}: a and b must both be f32 or both f64", self.name()),
+        };
+        Ok((out, Shape::from((rows, c))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (src_rows, c) = a.dims2()?;
+        let argmax = self.argmax.lock().expect("argmax lock");
+        fn grads<T: WithDType>(
+            g: &[T],
+            out: &[T],
+            slope: f64,
+            argmax: &[u32],
+            src_rows: usize,
+            c: usize,
+        ) -> (Vec<T>, Vec<T>) {
+            let slope = T::from_f64(slope);
+            let g_pre: Vec<T> = g.iter().zip(out).map(|(&g, &o)| if o > T::zero() { g } else { slope * g }).collect();
+            let mut g_a = vec![T::zero(); src_rows * c];
+            for (gr, am) in g_pre.chunks_exact(c).zip(argmax.chunks_exact(c)) {
+                for ch in 0..c {
+                    g_a[am[ch] as usize * c + ch] += gr[ch];
+                }
+            }
+            (g_a, g_pre)
+        }
+        let g = grad_res.contiguous()?.flatten_all()?;
+        let out = res.contiguous()?.flatten_all()?;
+        let rows = out.dim(0)? / c;
+        let (g_a, g_b) = match a.dtype() {
+            DType::F32 => {
+                let (ga, gb) = grads(&g.to_vec1::<f32>()?, &out.to_vec1::<f32>()?, self.slope, &argmax, src_rows, c);
+                (Tensor::from_vec(ga, (src_rows, c), a.device())?, Tensor::from_vec(gb, (rows, c), a.device())?)
+            }
+            DType::F64 => {
+                let (ga, gb) = grads(&g.to_vec1::<f64>()?, &out.to_vec1::<f64>()?, self.slope, &argmax, src_rows, c);
+                (Tensor::from_vec(ga, (src_rows, c), a.device())?, Tensor::from_vec(gb, (rows, c), a.device())?)
+            }
+            dt => bail!("{} backward: unsupported dtype {dt:?}", self.name()),
+        };
+        Ok((Some(g_a), Some(g_b)))
+    }
+}
