@@ -575,6 +575,35 @@ impl Visitor for Knn<'_> {
     }
 }
 
+/// For each query, its `k` nearest grid points at any distance (exact; nearest first, ties to the
+/// lower index), as `[queries, k]` point indices, in parallel over queries in the current rayon pool.
+/// `bound2[i]` is where query i's search starts: a squared distance within which it likely has k
+/// points (the largest distance to any k points is one that surely works); where it holds fewer, the
+/// search runs again without a bound (nearest columns first, so that costs little more). Needs
+/// `1 <= k <= grid.len()`.
+pub fn knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, bound2: &[f32]) -> Vec<u32> {
+    assert!(k >= 1 && k <= grid.len(), "need 1 <= k <= points (k = {k}, points = {})", grid.len());
+    assert_eq!(queries.len(), bound2.len(), "one bound a query");
+    let mut out = vec![0u32; queries.len() * k];
+    const CHUNK: usize = 128;
+    out.par_chunks_mut(CHUNK * k).enumerate().for_each(|(c, o)| {
+        let mut top = vec![0u64; k];
+        for (r, o) in o.chunks_exact_mut(k).enumerate() {
+            let (q, b2) = (queries[c * CHUNK + r], bound2[c * CHUNK + r]);
+            // f32::MAX, not infinity: the search needs a finite bound, and the visitor tightens it
+            // to the k-th distance as soon as it holds k points.
+            if !(b2.is_finite() && grid.knn_into(q, b2, &mut top) == k) {
+                let found = grid.knn_into(q, f32::MAX, &mut top);
+                debug_assert_eq!(found, k, "an unbounded search finds every point");
+            }
+            for (o, &key) in o.iter_mut().zip(top.iter()) {
+                *o = unpack(key).1;
+            }
+        }
+    });
+    out
+}
+
 /// For each query, its `k` nearest grid points within `radius` (exact; ties to the lower index),
 /// in parallel over queries in the current rayon pool. See [`Neighbors`] for the padding rules.
 pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f32) -> Neighbors {
@@ -692,6 +721,24 @@ mod tests {
                     assert_eq!((i, d), (ei, ed), "query {qi} slot {s} cell {cell}");
                 }
             }
+        }
+    }
+
+    /// The k nearest at any distance equal brute force (ties to the lower index) whatever the
+    /// starting bound: a good one, one too short (the retry), zero, infinity and NaN.
+    #[test]
+    fn knn_at_any_distance_matches_brute_force_for_any_starting_bound() {
+        let mut pts = cloud(1500, 21);
+        pts.extend([[0.5, 0.5, 0.5]; 3]);
+        pts.push([30.0, -20.0, 4.0]);
+        let queries: Vec<[f32; 3]> = cloud(200, 22).into_iter().chain([[0.5, 0.5, 0.5], [60.0, 60.0, -9.0]]).collect();
+        let g = NeighborGrid::new(&pts, 0.3).unwrap();
+        let k = 20;
+        let want: Vec<u32> =
+            queries.iter().flat_map(|q| brute(&pts, *q, k, f32::INFINITY).into_iter().map(|(i, _)| i)).collect();
+        for b in [0.5f32, 1e-6, 0.0, f32::INFINITY, f32::NAN] {
+            let bounds = vec![b; queries.len()];
+            assert_eq!(knn(&g, &queries, k, &bounds), want, "bound {b}");
         }
     }
 

@@ -27,7 +27,43 @@ pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u
 /// features too, so they start the row's threshold (fewer candidates kept). The result does not
 /// depend on the hint; a seed of the wrong shape or with indices out of range is ignored.
 pub fn knn_graph_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
+    if c == 3
+        && seed.is_none()
+        && let Some(g) = knn_graph_spatial(x, batch, n, m)
+    {
+        return g;
+    }
     if fused::available() { knn_graph_fused(x, batch, n, c, m, seed) } else { knn_graph_gemm(x, batch, n, c, m) }
+}
+
+/// [`knn_graph`] for three features (the first EdgeConv layer's xyz), by the geometry crate's
+/// neighbour grid instead of the Gram matrix: a query then looks at the points around it, not all n.
+/// Each search starts from the distance to the point's index neighbours (voxel order). Distances
+/// are computed directly rather than in the Gram form, so near-ties may order differently (both are
+/// exact up to f32 rounding). None where the grid refuses the points (non-finite coordinates).
+pub fn knn_graph_spatial(x: &[f32], batch: usize, n: usize, m: usize) -> Option<Vec<u32>> {
+    check_shapes(x, batch, n, 3, m);
+    let mut out = Vec::with_capacity(batch * n * m);
+    for b in 0..batch {
+        let pts: Vec<[f32; 3]> = x[b * n * 3..(b + 1) * n * 3].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+        let bounds: Vec<f32> = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let s = i.saturating_sub(m / 2).min(n - m);
+                pts[s..s + m].iter().map(|&p| gidseg_geom::neighbors::dist2(pts[i], p)).fold(0f32, f32::max)
+            })
+            .collect();
+        // Cells about twice the typical gap between consecutive points (in voxel order, mostly
+        // neighbours): 0.22 m on scan 000000, where 0.1 to 2.5 m cells took 3.7 to 17.5 ms.
+        let mut step: Vec<f32> = pts.windows(2).map(|w| gidseg_geom::neighbors::dist2(w[0], w[1])).collect();
+        let mid = step.len() / 2;
+        let typical = if step.is_empty() { 1.0 } else { *step.select_nth_unstable_by(mid, f32::total_cmp).1 };
+        let cell = (2.0 * typical.sqrt()).clamp(1e-3, 1e3);
+        let grid = gidseg_geom::neighbors::NeighborGrid::new(&pts, cell).ok()?;
+        let offset = (b * n) as u32;
+        out.extend(gidseg_geom::neighbors::knn(&grid, &pts, m, &bounds).into_iter().map(|j| j + offset));
+    }
+    Some(out)
 }
 
 /// [`knn_graph_seeded`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
@@ -338,6 +374,18 @@ mod tests {
     const PATHS: [(&str, GraphFn); 3] =
         [("fused", fused_unseeded), ("fused-seeded", fused_seeded), ("gemm", knn_graph_gemm)];
 
+    /// Every path, the spatial one included where there are three features.
+    fn paths_for(c: usize) -> Vec<(&'static str, GraphFn)> {
+        fn spatial(x: &[f32], batch: usize, n: usize, _c: usize, m: usize) -> Vec<u32> {
+            knn_graph_spatial(x, batch, n, m).expect("finite points")
+        }
+        let mut p = PATHS.to_vec();
+        if c == 3 {
+            p.push(("spatial", spatial));
+        }
+        p
+    }
+
     /// Every fast path's neighbours must be as near as brute force's, up to f32 rounding of the
     /// Gram-matrix form (an exact index match would fail on near-ties, which are legitimate). The
     /// sizes cross the fused kernel's tile (8 rows) and panel / block (48) boundaries, with one
@@ -347,7 +395,7 @@ mod tests {
         for ((batch, n, c, m), (name, path)) in
             [(1, 300, 3, 20), (2, 257, 64, 20), (1, 130, 128, 7), (1, 20, 5, 20), (1, 70, 1, 70)]
                 .into_iter()
-                .flat_map(|s| PATHS.map(|p| (s, p)))
+                .flat_map(|s| paths_for(s.2).into_iter().map(move |p| (s, p)))
         {
             println!("{name}: batch {batch}, n {n}, c {c}, m {m}");
             let x = random_features(batch, n, c, (n * c) as u64);
@@ -377,7 +425,7 @@ mod tests {
         // Exact arithmetic (small integers): the orders, ties included, must agree index for index.
         let n = 200;
         let x: Vec<f32> = (0..n).flat_map(|i| [(i % 10) as f32, (i / 10) as f32, ((i * 7) % 3) as f32]).collect();
-        for (name, path) in PATHS {
+        for (name, path) in paths_for(3) {
             assert_eq!(path(&x, 1, n, 3, 9), knn_graph_brute_force(&x, 1, n, 3, 9), "{name}");
         }
     }
