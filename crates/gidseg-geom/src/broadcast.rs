@@ -339,7 +339,11 @@ impl<'a> Batches<'a> {
     /// keep the lower index.
     fn solve(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
         let n = queries.len();
-        let padded = n.next_multiple_of(8);
+        #[cfg(target_arch = "x86_64")]
+        let wide = std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let wide = false;
+        let padded = n.next_multiple_of(if wide { 16 } else { 8 });
         for (v, a) in [(&mut self.qx, 0), (&mut self.qy, 1), (&mut self.qz, 2)] {
             v.clear();
             v.extend(queries.iter().map(|q| q[a]));
@@ -353,15 +357,18 @@ impl<'a> Batches<'a> {
         let (q, b) = ((&self.qx[..], &self.qy[..], &self.qz[..]), (&mut self.best_d[..], &mut self.best_i[..]));
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if wide {
+                // SAFETY: the CPU has AVX-512F (checked above).
+                unsafe { solve_avx512(cand, q, b) };
+            } else if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU has AVX2 (checked just above).
                 unsafe { solve_avx2(cand, q, b) };
             } else {
-                solve_kernel(cand, q, b);
+                solve_kernel::<8>(cand, q, b);
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
-        solve_kernel(cand, q, b);
+        solve_kernel::<8>(cand, q, b);
         for ((o, &d), &i) in out.iter_mut().zip(&self.best_d).zip(&self.best_i) {
             *o = (i, d);
         }
@@ -419,22 +426,22 @@ type Best<'a> = (&'a mut [f32], &'a mut [u32]);
 /// a block, held in registers while every candidate passes. Distances are [`dist2`]'s formula (no
 /// fused multiply-add, so every path rounds alike).
 #[inline(always)]
-fn solve_kernel((cx, cy, cz, cid): Candidates, (qx, qy, qz): Queries, (bd, bi): Best) {
+fn solve_kernel<const L: usize>((cx, cy, cz, cid): Candidates, (qx, qy, qz): Queries, (bd, bi): Best) {
     for ((((x8, y8), z8), d8), i8) in qx
-        .chunks_exact(8)
-        .zip(qy.chunks_exact(8))
-        .zip(qz.chunks_exact(8))
-        .zip(bd.chunks_exact_mut(8))
-        .zip(bi.chunks_exact_mut(8))
+        .chunks_exact(L)
+        .zip(qy.chunks_exact(L))
+        .zip(qz.chunks_exact(L))
+        .zip(bd.chunks_exact_mut(L))
+        .zip(bi.chunks_exact_mut(L))
     {
-        let x: [f32; 8] = x8.try_into().expect("8 lanes");
-        let y: [f32; 8] = y8.try_into().expect("8 lanes");
-        let z: [f32; 8] = z8.try_into().expect("8 lanes");
-        let mut d: [f32; 8] = (&*d8).try_into().expect("8 lanes");
-        let mut i: [u32; 8] = (&*i8).try_into().expect("8 lanes");
+        let x: [f32; L] = x8.try_into().expect("L lanes");
+        let y: [f32; L] = y8.try_into().expect("L lanes");
+        let z: [f32; L] = z8.try_into().expect("L lanes");
+        let mut d: [f32; L] = (&*d8).try_into().expect("L lanes");
+        let mut i: [u32; L] = (&*i8).try_into().expect("L lanes");
         for (((&px, &py), &pz), &ci) in cx.iter().zip(cy).zip(cz).zip(cid) {
             let p = [px, py, pz];
-            for l in 0..8 {
+            for l in 0..L {
                 let (dx, dy, dz) = (x[l] - p[0], y[l] - p[1], z[l] - p[2]);
                 let e = dx * dx + dy * dy + dz * dz;
                 let better = (e < d[l]) | ((e == d[l]) & (ci < i[l]));
@@ -452,7 +459,14 @@ fn solve_kernel((cx, cy, cz, cid): Candidates, (qx, qy, qz): Queries, (bd, bi): 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn solve_avx2(cand: Candidates, q: Queries, b: Best) {
-    solve_kernel(cand, q, b)
+    solve_kernel::<8>(cand, q, b)
+}
+
+/// [`solve_kernel`] compiled for AVX-512 (sixteen queries a step).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn solve_avx512(cand: Candidates, q: Queries, b: Best) {
+    solve_kernel::<16>(cand, q, b)
 }
 
 #[cfg(test)]
