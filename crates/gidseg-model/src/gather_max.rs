@@ -59,6 +59,18 @@ crate::simd::dispatch_avx2! {
     }
 }
 
+/// The backward of a gather-max: each output element's gradient added to the source row that won
+/// it (`argmax`, `[rows, c]`), into a fresh `[src_rows, c]`.
+fn scatter<T: WithDType>(g: &[T], argmax: &[u32], src_rows: usize, c: usize) -> Vec<T> {
+    let mut grad = vec![T::zero(); src_rows * c];
+    for (gr, am) in g.chunks_exact(c).zip(argmax.chunks_exact(c)) {
+        for ch in 0..c {
+            grad[am[ch] as usize * c + ch] += gr[ch];
+        }
+    }
+    grad
+}
+
 impl CustomOp1 for GatherMax {
     fn name(&self) -> &'static str {
         "gather-max"
@@ -92,22 +104,13 @@ impl CustomOp1 for GatherMax {
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
         let (src_rows, c) = arg.dims2()?;
         let argmax = self.argmax.lock().expect("argmax lock");
-        fn scatter<T: WithDType>(g: Vec<T>, argmax: &[u32], src_rows: usize, c: usize) -> Vec<T> {
-            let mut grad = vec![T::zero(); src_rows * c];
-            for (gr, am) in g.chunks_exact(c).zip(argmax.chunks_exact(c)) {
-                for ch in 0..c {
-                    grad[am[ch] as usize * c + ch] += gr[ch];
-                }
-            }
-            grad
-        }
         let g = grad_res.contiguous()?.flatten_all()?;
         let grad = match arg.dtype() {
             DType::F32 => {
-                Tensor::from_vec(scatter(g.to_vec1::<f32>()?, &argmax, src_rows, c), (src_rows, c), arg.device())?
+                Tensor::from_vec(scatter(&g.to_vec1::<f32>()?, &argmax, src_rows, c), (src_rows, c), arg.device())?
             }
             DType::F64 => {
-                Tensor::from_vec(scatter(g.to_vec1::<f64>()?, &argmax, src_rows, c), (src_rows, c), arg.device())?
+                Tensor::from_vec(scatter(&g.to_vec1::<f64>()?, &argmax, src_rows, c), (src_rows, c), arg.device())?
             }
             dt => bail!("gather-max backward: unsupported dtype {dt:?}"),
         };
@@ -223,13 +226,7 @@ impl candle_core::CustomOp2 for EdgeTail {
         ) -> (Vec<T>, Vec<T>) {
             let slope = T::from_f64(slope);
             let g_pre: Vec<T> = g.iter().zip(out).map(|(&g, &o)| if o > T::zero() { g } else { slope * g }).collect();
-            let mut g_a = vec![T::zero(); src_rows * c];
-            for (gr, am) in g_pre.chunks_exact(c).zip(argmax.chunks_exact(c)) {
-                for ch in 0..c {
-                    g_a[am[ch] as usize * c + ch] += gr[ch];
-                }
-            }
-            (g_a, g_pre)
+            (scatter(&g_pre, argmax, src_rows, c), g_pre)
         }
         let g = grad_res.contiguous()?.flatten_all()?;
         let out = res.contiguous()?.flatten_all()?;

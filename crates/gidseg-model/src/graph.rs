@@ -37,7 +37,8 @@ impl Graph {
         let n = rows / batch;
         let data = x.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let t = std::time::Instant::now();
-        let seed = prev.filter(|p| p.m == m.min(n) && p.idx.len() == batch * n * p.m).map(|p| p.idx.as_slice());
+        // knn_graph_seeded ignores a previous graph of another shape itself.
+        let seed = prev.map(|p| p.idx.as_slice());
         let idx = crate::knn_graph::knn_graph_seeded(&data, batch, n, c, m.min(n), seed);
         KNN_NANOS.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
         Ok(Graph::new(idx, m.min(n)))

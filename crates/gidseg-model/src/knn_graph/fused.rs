@@ -2,8 +2,8 @@
 //! running thresholds before anything is stored.
 //!
 //! Why: the sgemm-then-scan path repacks the whole feature matrix for every row block and writes
-//! and rereads every Gram value. Here the columns are packed once per graph into panels of 48, an
-//! 8 x 48 tile of dot products lives in 24 vector registers, and only the few values that can
+//! and rereads every Gram value. Here the columns are packed once per graph into panels of 48, a
+//! 6 x 48 tile of dot products lives in 18 vector registers, and only the few values that can
 //! enter a row's m nearest leave them. Two schedules:
 //! - without a seed graph, [`element_rows`]: each block of 48 rows against every panel, its own
 //!   (near in voxel order, so it tightens the thresholds) first; one selection a row.
@@ -20,10 +20,12 @@
 use super::{TopM, row_norms};
 use rayon::prelude::*;
 
-/// Rows of a register tile (8 rows x 3 vectors of 16 columns: 24 accumulators of 32 registers).
+/// Rows of a register tile (6 rows x 3 vectors of 16 columns: 18 accumulators of 32 registers;
+/// 8 rows measured the same).
 const TILE_ROWS: usize = 6;
 /// Columns of a packed panel, and rows of a block (so that blocks and panels pair up).
 const PANEL: usize = 48;
+
 /// Whether this CPU runs the fused kernel.
 pub(super) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
@@ -79,10 +81,7 @@ fn start_threshold(
     };
     match seed {
         Some(sd) => sd[i * m..(i + 1) * m].iter().for_each(|&j| visit((j - offset) as usize)),
-        None => {
-            let s = i.saturating_sub(m / 2).min(n - m);
-            (s..s + m).for_each(visit)
-        }
+        None => super::index_window(i, n, m).for_each(visit),
     }
     // The kernel rounds differently (FMA, another order): a margin well above that rounding
     // keeps the m seeds themselves from falling out, which would force the whole-row fallback.
@@ -142,8 +141,6 @@ pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset:
         (0..n).into_par_iter().map(|i| start_threshold(x, &norms, n, c, m, offset, Some(seed), i)).collect();
     // Phase 1, the diagonal tiles (each block against its own columns): near in space, they give
     // every row a threshold close to its final one before the long stretch.
-    // A worker's selection of a row mostly holds a few candidates: small buffers that grow on demand
-    // keep the n selections a worker holds from costing n full buffers.
     let mut diag = selections(seeds.into_iter(), m, 2 * m);
     diag.par_chunks_mut(PANEL).enumerate().for_each_init(
         || Scratch::new(c),
@@ -160,6 +157,8 @@ pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset:
     let selections: Vec<Vec<TopM>> = (0..workers)
         .into_par_iter()
         .map(|w| {
+            // A worker's selection of a row mostly holds a few candidates: buffers that grow on
+            // demand keep the n selections a worker holds from costing n full buffers.
             let mut tops = selections(diag.iter().map(|d| d.thr), m, 0);
             let mut scratch = Scratch::new(c);
             // Block I holds blocks - I - 1 tiles; interleaving gives the workers nearly equal shares.
@@ -296,7 +295,7 @@ fn for_bits(mut mask: u64, mut f: impl FnMut(usize)) {
     }
 }
 
-/// One 8 x 48 tile's operands: the rows `xr` (`[8, c]`) with their norms and thresholds, and a
+/// One 6 x 48 tile's operands: the rows `xr` (`[6, c]`) with their norms and thresholds, and a
 /// panel of 48 columns with theirs (`col_thr`: None on the diagonal, where only rows select).
 struct Tile<'a> {
     xr: &'a [f32],
@@ -321,8 +320,8 @@ fn tile_masks(
     assert!(tile.xr.len() >= TILE_ROWS * c && tile.panel.len() >= c * PANEL, "tile operands too short");
     #[cfg(target_arch = "x86_64")]
     {
-        // SAFETY: only reached through `element`, which asserts `available()` (AVX-512F); the
-        // operand lengths were asserted above.
+        // SAFETY: only reached through `element_rows` and `element_symmetric`, which assert
+        // `available()` (AVX-512F); the operand lengths were asserted above.
         unsafe { tile_masks_avx512(tile, row_vals, col_vals) }
     }
     #[cfg(not(target_arch = "x86_64"))]

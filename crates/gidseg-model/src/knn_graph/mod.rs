@@ -27,13 +27,28 @@ pub fn knn_graph(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u
 /// features too, so they start the row's threshold (fewer candidates kept). The result does not
 /// depend on the hint; a seed of the wrong shape or with indices out of range is ignored.
 pub fn knn_graph_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
+    let seed = seed.filter(|s| seed_fits(s, batch, n, m));
     if c == 3
         && seed.is_none()
         && let Some(g) = knn_graph_spatial(x, batch, n, m)
     {
         return g;
     }
-    if fused::available() { knn_graph_fused(x, batch, n, c, m, seed) } else { knn_graph_gemm(x, batch, n, c, m) }
+    fused_with_checked_seed(x, batch, n, c, m, seed)
+}
+
+/// Whether `seed` is a graph of `batch` elements of `n` points with `m` neighbours each, every index
+/// inside its own element.
+fn seed_fits(seed: &[u32], batch: usize, n: usize, m: usize) -> bool {
+    seed.len() == batch * n * m
+        && seed.chunks_exact(n * m).enumerate().all(|(b, e)| e.iter().all(|&j| j as usize / n == b))
+}
+
+/// The m points around point i in index order (clamped into 0..n): in voxel order mostly near in
+/// space, so the largest distance to them is a good first bound on i's m-th neighbour distance.
+fn index_window(i: usize, n: usize, m: usize) -> std::ops::Range<usize> {
+    let s = i.saturating_sub(m / 2).min(n - m);
+    s..s + m
 }
 
 /// [`knn_graph`] for three features (the first EdgeConv layer's xyz), by the geometry crate's
@@ -49,8 +64,10 @@ pub fn knn_graph_spatial(x: &[f32], batch: usize, n: usize, m: usize) -> Option<
         let bounds: Vec<f32> = (0..n)
             .into_par_iter()
             .map(|i| {
-                let s = i.saturating_sub(m / 2).min(n - m);
-                pts[s..s + m].iter().map(|&p| gidseg_geom::neighbors::dist2(pts[i], p)).fold(0f32, f32::max)
+                pts[index_window(i, n, m)]
+                    .iter()
+                    .map(|&p| gidseg_geom::neighbors::dist2(pts[i], p))
+                    .fold(0f32, f32::max)
             })
             .collect();
         // Cells about twice the typical gap between consecutive points (in voxel order, mostly
@@ -68,14 +85,15 @@ pub fn knn_graph_spatial(x: &[f32], batch: usize, n: usize, m: usize) -> Option<
 
 /// [`knn_graph_seeded`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
 pub fn knn_graph_fused(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
+    fused_with_checked_seed(x, batch, n, c, m, seed.filter(|s| seed_fits(s, batch, n, m)))
+}
+
+/// [`knn_graph_fused`] for a seed that [`seed_fits`] (or none).
+fn fused_with_checked_seed(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
     check_shapes(x, batch, n, c, m);
     if !fused::available() {
         return knn_graph_gemm(x, batch, n, c, m);
     }
-    let seed = seed.filter(|s| {
-        s.len() == batch * n * m
-            && s.chunks_exact(n * m).enumerate().all(|(b, e)| e.iter().all(|&j| j as usize / n == b))
-    });
     let mut out = vec![0u32; batch * n * m];
     out.par_chunks_mut(n * m).enumerate().for_each(|(b, elem_out)| {
         let xb = &x[b * n * c..(b + 1) * n * c];
@@ -110,11 +128,12 @@ pub fn knn_graph_gemm(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> 
                 gram_rows(xb, n, c, r0, rows, gram);
                 for r in 0..rows {
                     let row = &gram[r * n..(r + 1) * n];
+                    let (done, rest) = rows_out.split_at_mut(r * m);
                     // Consecutive rows are usually near each other (callers keep samples in voxel
                     // order), so the previous row's neighbours are a good first guess.
-                    let seeded = r > 0 && top.j.len() == m;
-                    select_top_m(top, row, nb, seeded);
-                    top.finish(|j| nb[j] - 2.0 * row[j], n, &mut rows_out[r * m..(r + 1) * m], offset);
+                    let previous = (r > 0).then(|| &done[(r - 1) * m..]);
+                    select_top_m(top, row, nb, previous, offset);
+                    top.finish(|j| nb[j] - 2.0 * row[j], n, &mut rest[..m], offset);
                 }
             },
         );
@@ -173,8 +192,8 @@ fn gram_rows(x: &[f32], n: usize, c: usize, r0: usize, rows: usize, gram: &mut [
 }
 
 crate::simd::dispatch_avx2! {
-    fn select_top_m(top: &mut TopM, gram_row: &[f32], norms: &[f32], seeded: bool) {
-        top.select(gram_row, norms, seeded)
+    fn select_top_m(top: &mut TopM, gram_row: &[f32], norms: &[f32], previous: Option<&[u32]>, offset: u32) {
+        top.select(gram_row, norms, previous, offset)
     }
 }
 
@@ -189,8 +208,6 @@ crate::simd::dispatch_avx2! {
 #[derive(Debug, Clone)]
 struct TopM {
     m: usize,
-    /// The selected indices of the last finished row, nearest first, ties to the lower index.
-    j: Vec<u32>,
     /// The current threshold: a candidate at or below it is appended.
     thr: f32,
     /// Candidates as [`key`]s: one integer compare orders them by (distance, index).
@@ -222,7 +239,7 @@ impl TopM {
 
     /// A selection whose buffer starts with room for `cap` candidates (it grows when needed).
     fn with_capacity(m: usize, cap: usize) -> Self {
-        TopM { m, j: Vec::new(), thr: f32::INFINITY, buf: Vec::with_capacity(cap) }
+        TopM { m, thr: f32::INFINITY, buf: Vec::with_capacity(cap) }
     }
 
     /// Starts a row with the threshold `thr` (the largest distance of any m distinct candidates).
@@ -274,22 +291,20 @@ impl TopM {
         }
         self.compact();
         self.buf.sort_unstable();
-        self.j.clear();
-        self.j.extend(self.buf.iter().map(|&k| k as u32));
-        for (o, &j) in out.iter_mut().zip(&self.j) {
-            *o = j + offset;
+        for (o, &k) in out.iter_mut().zip(&self.buf) {
+            *o = k as u32 + offset;
         }
     }
 
     /// Scans one Gram row (inlined into the AVX2 build of [`select_top_m`]), starting from the
     /// previous row's neighbours when `seeded`, else from the first m columns.
     #[inline(always)]
-    fn select(&mut self, gram_row: &[f32], norms: &[f32], seeded: bool) {
+    fn select(&mut self, gram_row: &[f32], norms: &[f32], previous: Option<&[u32]>, offset: u32) {
         let (m, n) = (self.m, gram_row.len());
         let dist = |j: u32| norms[j as usize] - 2.0 * gram_row[j as usize];
         // Any m distinct candidates bound the m-th smallest distance from above.
-        let thr = if seeded {
-            self.j.iter().map(|&j| dist(j)).fold(f32::NEG_INFINITY, f32::max)
+        let thr = if let Some(previous) = previous {
+            previous.iter().map(|&j| dist(j - offset)).fold(f32::NEG_INFINITY, f32::max)
         } else {
             (0..m as u32).map(dist).fold(f32::NEG_INFINITY, f32::max)
         };
