@@ -5,7 +5,10 @@
 //! cells of an xy column over any z-range are one contiguous run of points. A query visits the
 //! columns ring by ring around its own (then, for far reaches, row by row), skips every column
 //! whose rectangle lies beyond the current bound and stops once a whole ring does, and in each
-//! column scans only the z-cells the bound still reaches. Results are exact: equal to brute force
+//! column scans only the z-cells the bound still reaches. [`radius_knn`] with a small radius skips
+//! the bounded search: it filters every point of the ball's columns (sixteen a step with AVX-512)
+//! and sorts what lies within R, which costs less than keeping K sorted at every point seen
+//! (3.6 -> 2.2 ms for the benchmark's 4096 queries). Results are exact: equal to brute force
 //! with squared distances computed by [`dist2`], ties broken to the lower point index. For the
 //! 0.5 m dense neighbourhoods it beats a KD-tree (`kiddo`) on build and query alike (see
 //! `benches/kernels.rs` and the crate README), so it is the only neighbour search of the crate.
@@ -367,6 +370,39 @@ impl NeighborGrid {
         self.search(&Point(q), &mut Within { r2, out });
     }
 
+    /// The contiguous runs of points (`start..end` of the point arrays), one a column, that hold
+    /// every point within squared distance `r2` of `shape` (a point or the box `lo..=hi`): the
+    /// columns of the reach's rectangle whose own rectangle lies within it, each cut to the reach's
+    /// z-cells. False (and nothing visited) where the rectangle spans more than 64 columns.
+    #[inline(always)]
+    fn reach_runs<S: Shape>(
+        &self,
+        shape: &S,
+        lo: [f32; 3],
+        hi: [f32; 3],
+        r2: f32,
+        mut run: impl FnMut(usize, usize),
+    ) -> bool {
+        let r = r2.sqrt() + self.eps;
+        let (ix0, ix1) = (self.coord(lo[0] - r, 0), self.coord(hi[0] + r, 0));
+        let (iy0, iy1) = (self.coord(lo[1] - r, 1), self.coord(hi[1] + r, 1));
+        if (ix1 - ix0 + 1) * (iy1 - iy0 + 1) > 64 {
+            return false;
+        }
+        let (iz0, iz1) = (self.coord(lo[2] - r, 2), self.coord(hi[2] + r, 2));
+        for ix in ix0..=ix1 {
+            let (x0, x1) = self.extent(0, ix);
+            for iy in iy0..=iy1 {
+                let (y0, y1) = self.extent(1, iy);
+                if shape.rect_d2(x0, x1, y0, y1, self.eps) <= r2 {
+                    let base = (ix * self.n[1] + iy) * self.n[2];
+                    run(self.start[base + iz0] as usize, self.start[base + iz1 + 1] as usize);
+                }
+            }
+        }
+        true
+    }
+
     /// Every point within squared distance `r2` of the box `lo..=hi` (per axis), as (index, squared
     /// distance to the box), in no order.
     pub fn within_box(&self, lo: [f32; 3], hi: [f32; 3], r2: f32, out: &mut Vec<(u32, f32)>) {
@@ -375,37 +411,52 @@ impl NeighborGrid {
             return;
         }
         let q = Cuboid { lo, hi };
-        let r = r2.sqrt() + self.eps;
-        let (ix0, ix1) = (self.coord(lo[0] - r, 0), self.coord(hi[0] + r, 0));
-        let (iy0, iy1) = (self.coord(lo[1] - r, 1), self.coord(hi[1] + r, 1));
-        if (ix1 - ix0 + 1) * (iy1 - iy0 + 1) > 64 {
-            self.search(&q, &mut Within { r2, out });
-            return;
-        }
-        // A small reach: one contiguous run of points a column of the rectangle, filtered without
-        // branches into `out` (written past its length, then cut back).
-        let (iz0, iz1) = (self.coord(lo[2] - r, 2), self.coord(hi[2] + r, 2));
+        // A small reach: each run filtered without branches into `out` (written past its length,
+        // then cut back).
         let mut len = 0usize;
-        for ix in ix0..=ix1 {
-            let (x0, x1) = self.extent(0, ix);
-            for iy in iy0..=iy1 {
-                let (y0, y1) = self.extent(1, iy);
-                if q.rect_d2(x0, x1, y0, y1, self.eps) > r2 {
-                    continue;
-                }
-                let base = (ix * self.n[1] + iy) * self.n[2];
-                let (s, e) = (self.start[base + iz0] as usize, self.start[base + iz1 + 1] as usize);
-                if out.len() < len + (e - s) {
-                    out.resize(len + (e - s), (0, 0.0));
-                }
-                for j in s..e {
-                    let d2 = q.d2([self.x[j], self.y[j], self.z[j]]);
-                    out[len] = (self.id[j], d2);
-                    len += (d2 <= r2) as usize;
-                }
+        let small = self.reach_runs(&q, lo, hi, r2, |s, e| {
+            if out.len() < len + (e - s) {
+                out.resize(len + (e - s), (0, 0.0));
             }
+            for j in s..e {
+                let d2 = q.d2([self.x[j], self.y[j], self.z[j]]);
+                out[len] = (self.id[j], d2);
+                len += (d2 <= r2) as usize;
+            }
+        });
+        if small {
+            out.truncate(len);
+        } else {
+            self.search(&q, &mut Within { r2, out });
         }
-        out.truncate(len);
+    }
+
+    /// Every point within squared distance `r2` of q, as packed (squared distance, index) keys in
+    /// `s.keys` (replaced), in no order; false (and nothing found) where the ball's rectangle spans
+    /// more than 64 columns. One straight pass over each run, filtered without branches (sixteen
+    /// lanes and a compressing store where `WIDE`): for small radii this beats a bounded search,
+    /// which keeps its best K sorted at every point it sees.
+    #[inline(always)]
+    fn ball_keys<const WIDE: bool>(&self, q: [f32; 3], r2: f32, s: &mut BallScratch) -> bool {
+        let mut len = 0usize;
+        let small = self.reach_runs(&Point(q), q, q, r2, |a, b| {
+            if s.d.len() < len + (b - a) {
+                s.d.resize(len + (b - a), 0.0);
+                s.id.resize(len + (b - a), 0);
+            }
+            let run = (&self.x[a..b], &self.y[a..b], &self.z[a..b], &self.id[a..b]);
+            let out = (&mut s.d[len..len + (b - a)], &mut s.id[len..len + (b - a)]);
+            #[cfg(target_arch = "x86_64")]
+            if WIDE {
+                // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
+                len += unsafe { filter_avx512(q, r2, run, out) };
+                return;
+            }
+            len += filter(q, r2, run, out);
+        });
+        s.keys.clear();
+        s.keys.extend(s.d[..len].iter().zip(&s.id[..len]).map(|(&d, &i)| pack(d, i)));
+        small
     }
 
     /// The K nearest points within squared distance `r2` of q into `top` (sorted packed keys);
@@ -415,6 +466,70 @@ impl NeighborGrid {
         self.search(&Point(q), &mut v);
         v.len
     }
+}
+
+/// Buffers of [`NeighborGrid::ball_keys`].
+#[derive(Default)]
+struct BallScratch {
+    d: Vec<f32>,
+    id: Vec<u32>,
+    keys: Vec<u64>,
+}
+
+type Run<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [u32]);
+
+/// The points of `run` within `r2` of q, their squared distances and indices written to the front
+/// of `out` (as long as the run); returns how many.
+#[inline(always)]
+fn filter(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f32], &mut [u32])) -> usize {
+    let mut m = 0usize;
+    for j in 0..xs.len() {
+        let d = dist2(q, [xs[j], ys[j], zs[j]]);
+        // m <= j < the run's length = out's length.
+        d_out[m] = d;
+        i_out[m] = ids[j];
+        m += (d <= r2) as usize;
+    }
+    m
+}
+
+/// [`filter`] sixteen points a step with a compressing store (same distances: no fused
+/// multiply-add, [`dist2`]'s order of operations).
+///
+/// # Safety
+/// The CPU must have AVX-512F; `out`'s slices must be at least as long as the run's.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn filter_avx512(
+    q: [f32; 3],
+    r2: f32,
+    (xs, ys, zs, ids): Run,
+    (d_out, i_out): (&mut [f32], &mut [u32]),
+) -> usize {
+    use std::arch::x86_64::*;
+    let n = xs.len();
+    debug_assert!(ys.len() == n && zs.len() == n && ids.len() == n && d_out.len() >= n && i_out.len() >= n);
+    let (qx, qy, qz, rr) = (_mm512_set1_ps(q[0]), _mm512_set1_ps(q[1]), _mm512_set1_ps(q[2]), _mm512_set1_ps(r2));
+    let (mut m, mut j) = (0usize, 0usize);
+    while j < n {
+        let lanes: __mmask16 = if n - j >= 16 { u16::MAX } else { (1u16 << (n - j)) - 1 };
+        // SAFETY: the masked loads read lanes j..j + 16 only where the mask is set, all below n;
+        // the compressing stores write keep.count_ones() lanes from m, and m + kept <= j + 16 and
+        // <= n (at most one kept a point) fits the outputs.
+        unsafe {
+            let dx = _mm512_sub_ps(qx, _mm512_maskz_loadu_ps(lanes, xs.as_ptr().add(j)));
+            let dy = _mm512_sub_ps(qy, _mm512_maskz_loadu_ps(lanes, ys.as_ptr().add(j)));
+            let dz = _mm512_sub_ps(qz, _mm512_maskz_loadu_ps(lanes, zs.as_ptr().add(j)));
+            let d = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
+            let keep = _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(lanes, d, rr);
+            _mm512_mask_compressstoreu_ps(d_out.as_mut_ptr().add(m), keep, d);
+            let id = _mm512_maskz_loadu_epi32(lanes, ids.as_ptr().add(j) as *const i32);
+            _mm512_mask_compressstoreu_epi32(i_out.as_mut_ptr().add(m) as *mut i32, keep, id);
+            m += keep.count_ones() as usize;
+        }
+        j += 16;
+    }
+    m
 }
 
 /// What a grid search looks around: a point or an axis-aligned box.
@@ -623,13 +738,18 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
             let rows = &queries[c * CHUNK..c * CHUNK + idx.len() / k];
             #[cfg(target_arch = "x86_64")]
             {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked just above).
+                    unsafe { knn_rows_avx512(grid, rows, k, r2, (idx, d2, valid)) };
+                    return;
+                }
                 if std::arch::is_x86_feature_detected!("avx2") {
                     // SAFETY: the CPU has AVX2 (checked just above).
-                    unsafe { knn_rows_avx2(grid, rows, k, r2, idx, d2, valid) };
+                    unsafe { knn_rows_avx2(grid, rows, k, r2, (idx, d2, valid)) };
                     return;
                 }
             }
-            knn_rows(grid, rows, k, r2, idx, d2, valid);
+            knn_rows::<false>(grid, rows, k, r2, (idx, d2, valid));
         });
     out
 }
@@ -637,32 +757,38 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
 /// [`knn_rows`] compiled for AVX2 (same results: no fused multiply-add).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn knn_rows_avx2(
-    g: &NeighborGrid,
-    q: &[[f32; 3]],
-    k: usize,
-    r2: f32,
-    idx: &mut [u32],
-    d2: &mut [f32],
-    valid: &mut [bool],
-) {
-    knn_rows(g, q, k, r2, idx, d2, valid)
+fn knn_rows_avx2(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
+    knn_rows::<false>(g, q, k, r2, out)
 }
 
-/// The rows of [`radius_knn`] for `queries`.
+/// [`knn_rows`] with sixteen-lane filters (same results).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
+    knn_rows::<true>(g, q, k, r2, out)
+}
+
+type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
+
+/// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
+/// small, else a bounded search.
 #[inline(always)]
-fn knn_rows(
-    grid: &NeighborGrid,
-    queries: &[[f32; 3]],
-    k: usize,
-    r2: f32,
-    idx: &mut [u32],
-    d2: &mut [f32],
-    valid: &mut [bool],
-) {
+fn knn_rows<const WIDE: bool>(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, r2: f32, (idx, d2, valid): Rows) {
     let mut top = vec![0u64; k];
+    let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
-        let mut found = grid.knn_into(*q, r2, &mut top);
+        let mut found = if grid.ball_keys::<WIDE>(*q, r2, &mut scratch) {
+            let keys = &mut scratch.keys;
+            if keys.len() > k {
+                keys.select_nth_unstable(k - 1);
+                keys.truncate(k);
+            }
+            keys.sort_unstable();
+            top[..keys.len()].copy_from_slice(keys);
+            keys.len()
+        } else {
+            grid.knn_into(*q, r2, &mut top)
+        };
         let o = row * k;
         if found == 0 {
             // Nothing within R: hold the nearest point at any distance, marked invalid.
@@ -708,9 +834,15 @@ mod tests {
         pts.extend([[0.5, 0.5, 0.5]; 4]);
         pts.extend((0..50).map(|i| [(i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.25]));
         let queries: Vec<[f32; 3]> = cloud(300, 9).into_iter().chain([[0.5, 0.5, 0.5], [0.4, 0.2, 0.25]]).collect();
-        for cell in [0.1f32, 0.25, 0.7] {
+        // Cells of 0.03 m make the ball span more than 64 columns: the bounded search serves it.
+        for cell in [0.03f32, 0.1, 0.25, 0.7] {
             let g = NeighborGrid::new(&pts, cell).unwrap();
             let nb = radius_knn(&g, &queries, 16, 0.3);
+            // The portable filter gives what the dispatched one (AVX-512 here, where the CPU has it) does.
+            let n = queries.len() * 16;
+            let mut portable = (vec![0u32; n], vec![0f32; n], vec![false; n]);
+            knn_rows::<false>(&g, &queries, 16, 0.3f32 * 0.3, (&mut portable.0, &mut portable.1, &mut portable.2));
+            assert_eq!((&portable.0, &portable.1, &portable.2), (&nb.idx, &nb.d2, &nb.valid), "cell {cell}");
             for (qi, q) in queries.iter().enumerate() {
                 let bf = brute(&pts, *q, 16, 0.3 * 0.3);
                 let row = qi * 16..qi * 16 + 16;
