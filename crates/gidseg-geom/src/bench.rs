@@ -49,7 +49,7 @@ pub fn run_once(cloud: &PointCloud, cfg: &Config) -> Result<([f64; 8], RunSizes)
     };
     let crop = crop_xy(&cloud.xyz, &cloud.intensity, cfg.accumulate.crop_radius);
     lap(0, &mut t, false);
-    let dense = VoxelGrid::new(&crop.xyz, Some(&crop.intensity), cfg.voxel.dense)?;
+    let dense = VoxelGrid::new_grouped(&crop.xyz, Some(&crop.intensity), cfg.voxel.dense, cfg.voxel.global)?;
     lap(1, &mut t, false);
     let global = dense.coarser(&crop.xyz, Some(&crop.intensity), cfg.voxel.global)?;
     lap(2, &mut t, false);

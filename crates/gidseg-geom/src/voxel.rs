@@ -9,6 +9,12 @@
 //! a voxel. Voxels are therefore numbered in key order, independent of the input's point order.
 //! Per voxel: the centroid of its points' xyz (summed in f64), [`VoxelGrid::mean`] of any per-point
 //! value (intensity), [`VoxelGrid::majority`] of labels, and the point -> voxel map.
+//!
+//! A dense grid made for a global one ([`VoxelGrid::new_grouped`], [`VoxelGrid::nested`]) orders its
+//! voxels by the global cell first (x-major) and by the sub-cell within it second, so that every
+//! global voxel is a contiguous range of dense voxels and [`VoxelGrid::coarsen`] merges them in one
+//! pass without sorting again. Every pass is free of data-dependent branches: run sums come from
+//! prefix sums taken at the run starts, and voxel sums are running sums restarted at each new key.
 
 use crate::error::{Error, Result};
 use gidseg_io::schema::IGNORE;
@@ -27,20 +33,35 @@ pub struct VoxelGrid {
     pub point_voxel: Vec<u32>,
     /// Integer cell of each voxel, `floor(p * (1 / size))` per axis.
     pub cells: Vec<[i32; 3]>,
+    /// Voxels are ordered by their cell shifted right by this many bits (the cells of a grid
+    /// `2^group_shift` times coarser) first; 0 for plain key order.
+    pub group_shift: u32,
 }
 
 /// Temporaries of [`VoxelGrid::new`], kept per thread so that a run over many scans does not hand
 /// megabytes back to the allocator (and take page faults for them again) for every scan.
 #[derive(Default)]
 struct Scratch {
+    keys: Vec<u64>,
+    point_run: Vec<u32>,
     run_key: Vec<u64>,
     run_start: Vec<u32>,
-    run_sum: Vec<[f64; 4]>,
+    run_prefix: Vec<[f64; 4]>,
     run_voxel: Vec<u32>,
+    voxel_sum: Vec<[f64; 4]>,
+    voxel_key: Vec<u64>,
     packed: Vec<u64>,
     packed_buf: Vec<u64>,
     wide: Vec<u128>,
     wide_buf: Vec<u128>,
+}
+
+/// Grows `v` to at least `n` elements without touching the ones it has: for buffers whose every
+/// slot is written before it is read.
+fn grow<T: Copy + Default>(v: &mut Vec<T>, n: usize) {
+    if v.len() < n {
+        v.resize(n, T::default());
+    }
 }
 
 thread_local! {
@@ -98,13 +119,47 @@ pub(crate) fn first_bad(xyz: &[[f32; 3]]) -> Error {
     Error::input("", format!("point {i} has a non-finite coordinate {:?}", xyz.get(i)))
 }
 
-/// Per-axis integer bounds of the cells the points fall into.
+/// Per-axis integer bounds of the cells the points fall into, and the key layout: the lowest cell
+/// (rounded down to a multiple of `2^shift`), then per axis the bits of the group cell
+/// (`(cell - min) >> shift`); the key is the group cells packed x-major followed by the `shift` low
+/// bits of x, y and z.
 struct CellBounds {
     min: [i32; 3],
     bits: [u32; 3],
+    shift: u32,
 }
 
-fn cell_bounds(xyz: &[[f32; 3]], inv: f32) -> Result<CellBounds> {
+impl CellBounds {
+    fn key_bits(&self) -> u32 {
+        self.bits.iter().sum::<u32>() + 3 * self.shift
+    }
+
+    /// The key of a cell given relative to `min` (every axis non-negative).
+    #[inline(always)]
+    fn key(&self, c: [u32; 3]) -> u64 {
+        let (s, m) = (self.shift, (1u32 << self.shift) - 1);
+        let g = |a: usize| (c[a] >> s) as u64;
+        let group = (((g(0) << self.bits[1]) | g(1)) << self.bits[2]) | g(2);
+        let low = (((c[0] & m) as u64) << (2 * s)) | (((c[1] & m) as u64) << s) | (c[2] & m) as u64;
+        (group << (3 * s)) | low
+    }
+
+    /// The absolute cell of a key.
+    fn cell(&self, key: u64) -> [i32; 3] {
+        let (s, m) = (self.shift, (1u64 << self.shift) - 1);
+        let mask = |bits: u32| (1u64 << bits) - 1;
+        let group = key >> (3 * s);
+        let g = [
+            group >> (self.bits[1] + self.bits[2]),
+            (group >> self.bits[2]) & mask(self.bits[1]),
+            group & mask(self.bits[2]),
+        ];
+        let low = [(key >> (2 * s)) & m, (key >> s) & m, key & m];
+        std::array::from_fn(|a| ((g[a] << s) | low[a]) as i32 + self.min[a])
+    }
+}
+
+fn cell_bounds(xyz: &[[f32; 3]], inv: f32, shift: u32) -> Result<CellBounds> {
     let (lo, hi) = bounds(xyz).ok_or_else(|| first_bad(xyz))?;
     let mut min = [0i32; 3];
     let mut bits = [0u32; 3];
@@ -117,23 +172,51 @@ fn cell_bounds(xyz: &[[f32; 3]], inv: f32) -> Result<CellBounds> {
                 format!("extent {}..{} m on axis {a} is too large for {} m voxels", lo[a], hi[a], 1.0 / inv),
             ));
         }
-        min[a] = c0 as i32;
-        let span = (c1 as i64 - c0 as i64) as u64;
+        // Rounded down to a multiple of 2^shift (towards minus infinity), so that the group
+        // cell of a cell is its arithmetic shift, less a constant.
+        min[a] = (c0 as i32) & !((1i32 << shift) - 1);
+        let span = ((c1 as i64 - min[a] as i64) as u64) >> shift;
         bits[a] = 64 - span.leading_zeros();
     }
-    if bits.iter().sum::<u32>() > 64 {
+    let b = CellBounds { min, bits, shift };
+    if b.key_bits() > 64 {
         return Err(Error::input(
             "",
             format!("extent {lo:?}..{hi:?} m holds more than 2^64 voxels of {} m", 1.0 / inv),
         ));
     }
-    Ok(CellBounds { min, bits })
+    Ok(b)
+}
+
+/// The power-of-two factor (as a shift) by which `coarse` is a multiple of `fine`, where binning
+/// at `coarse` is exactly binning at `fine` and shifting the cells: `1 / coarse` times the factor
+/// must be `1 / fine` in f32 (as for 0.1 and 0.2 m).
+fn exact_shift(fine: f32, coarse: f32) -> Option<u32> {
+    let factor = (coarse / fine).round();
+    ((2.0..1024.0).contains(&factor) && (factor as u32).is_power_of_two() && (1.0 / coarse) * factor == 1.0 / fine)
+        .then(|| (factor as u32).trailing_zeros())
 }
 
 impl VoxelGrid {
     /// Bins `xyz` into voxels of edge `size`, averaging `intensity` too where given. Every
     /// coordinate must be finite (drop the others first).
     pub fn new(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32) -> Result<VoxelGrid> {
+        Self::with_shift(xyz, intensity, size, 0)
+    }
+
+    /// [`VoxelGrid::new`] with the voxels ordered for a later [`VoxelGrid::coarsen`] to
+    /// `group_size`: by the `group_size` cell first, then by the cell within it, so that each
+    /// coarse voxel is a contiguous range of these. The same voxels as `new` gives, numbered
+    /// otherwise; plain key order where `group_size` is not an exact power-of-two multiple of `size`.
+    pub fn new_grouped(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, group_size: f32) -> Result<VoxelGrid> {
+        match exact_shift(size, group_size) {
+            // A grouped key holds up to 3 bits more than a plain one; where it does not fit, plain.
+            Some(shift) => Self::with_shift(xyz, intensity, size, shift).or_else(|_| Self::new(xyz, intensity, size)),
+            None => Self::new(xyz, intensity, size),
+        }
+    }
+
+    fn with_shift(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, shift: u32) -> Result<VoxelGrid> {
         if !(size > 0.0 && size.is_finite()) {
             return Err(Error::input("", format!("voxel size must be positive, got {size}")));
         }
@@ -147,10 +230,10 @@ impl VoxelGrid {
             return Err(Error::input("", format!("{} intensities for {n} points", i.len())));
         }
         if n == 0 {
-            return Ok(VoxelGrid { size, ..Default::default() });
+            return Ok(VoxelGrid { size, group_shift: shift, ..Default::default() });
         }
         let inv = 1.0 / size;
-        let b = cell_bounds(xyz, inv)?;
+        let b = cell_bounds(xyz, inv, shift)?;
         SCRATCH.with(|s| Ok(Self::build(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
     }
 
@@ -163,115 +246,113 @@ impl VoxelGrid {
         s: &mut Scratch,
     ) -> Self {
         let n = xyz.len();
-        let (sy, sz) = ((b.bits[1] + b.bits[2]) as u64, b.bits[2] as u64);
-        let key_bits = b.bits[0] + b.bits[1] + b.bits[2];
+        let key_bits = b.key_bits();
+        // Keys first, in a loop of its own that the compiler vectorises.
         // SAFETY (floor_i32): cell_bounds checked every coordinate finite and p * inv within +-2^30.
-        let key_of = |p: &[f32; 3]| -> u64 {
-            let c = |a: usize| (unsafe { floor_i32(p[a] * inv) } - b.min[a]) as u32 as u64;
-            (c(0) << sy) | (c(1) << sz) | c(2)
-        };
-        let mut grid = VoxelGrid { size, point_voxel: vec![0; n], ..Default::default() };
-        // Runs of consecutive points with one key, compacted without branches; point_voxel holds
-        // each point's run until the runs have voxels.
-        s.run_key.clear();
-        s.run_key.resize(n, 0);
-        s.run_start.clear();
-        s.run_start.resize(n + 1, 0);
+        grow(&mut s.keys, n);
+        for (k, p) in s.keys.iter_mut().zip(xyz) {
+            *k = b.key(std::array::from_fn(|a| (unsafe { floor_i32(p[a] * inv) } - b.min[a]) as u32));
+        }
+        // Runs of consecutive points with one key, compacted without branches (a slot is written at
+        // every point and kept only where a run starts), with the prefix sums of xyz and intensity
+        // (f64) before each run's first point: a run's sum is the difference of two prefixes.
+        grow(&mut s.point_run, n);
+        grow(&mut s.run_key, n);
+        grow(&mut s.run_start, n + 1);
+        grow(&mut s.run_prefix, n + 1);
         let mut runs = 0usize;
-        let mut last = !key_of(&xyz[0]);
-        for (i, p) in xyz.iter().enumerate() {
-            let k = key_of(p);
+        let mut last = !s.keys[0];
+        let mut prefix = [0f64; 4];
+        for i in 0..n {
+            let k = s.keys[i];
             s.run_key[runs] = k;
             s.run_start[runs] = i as u32;
+            s.run_prefix[runs] = prefix;
             runs += (k != last) as usize;
-            grid.point_voxel[i] = runs as u32 - 1;
+            s.point_run[i] = runs as u32 - 1;
             last = k;
-        }
-        s.run_key.truncate(runs);
-        s.run_start.truncate(runs);
-        s.run_start.push(n as u32);
-        // Sums of each run (f64; intensity in the fourth lane).
-        s.run_sum.clear();
-        s.run_sum.resize(runs, [0.0; 4]);
-        for (r, sum) in s.run_sum.iter_mut().enumerate() {
-            for i in s.run_start[r] as usize..s.run_start[r + 1] as usize {
-                let p = xyz[i];
-                sum[0] += p[0] as f64;
-                sum[1] += p[1] as f64;
-                sum[2] += p[2] as f64;
-                sum[3] += intensity.map_or(0.0, |int| int[i] as f64);
+            let p = xyz[i];
+            let v = [p[0] as f64, p[1] as f64, p[2] as f64, intensity.map_or(0.0, |int| int[i] as f64)];
+            for a in 0..4 {
+                prefix[a] += v[a];
             }
         }
+        s.run_start[runs] = n as u32;
+        s.run_prefix[runs] = prefix;
         // Runs sorted by key, packed with their index in one u64 where that fits, else in a u128.
         let idx_bits = 64 - ((runs - 1) as u64).leading_zeros().min(63);
         let narrow = key_bits + idx_bits <= 64;
         let mask = (1u64 << idx_bits) - 1;
         if narrow {
             s.packed.clear();
-            s.packed.extend(s.run_key.iter().enumerate().map(|(r, &k)| (k << idx_bits) | r as u64));
+            s.packed.extend(s.run_key[..runs].iter().enumerate().map(|(r, &k)| (k << idx_bits) | r as u64));
             crate::radix::sort_by_key(&mut s.packed, &mut s.packed_buf, key_bits, |x| x >> idx_bits);
         } else {
             s.wide.clear();
-            s.wide.extend(s.run_key.iter().enumerate().map(|(r, &k)| ((k as u128) << 32) | r as u128));
+            s.wide.extend(s.run_key[..runs].iter().enumerate().map(|(r, &k)| ((k as u128) << 32) | r as u128));
             crate::radix::sort_by_key(&mut s.wide, &mut s.wide_buf, key_bits, |x| (x >> 32) as u64);
         }
-        let sorted = |i: usize| -> (u64, usize) {
-            if narrow {
+        // Voxels in key order: each run's voxel, and running sums over the runs of a voxel,
+        // restarted at each new key and stored at every run (the voxel's last store is its sum).
+        grow(&mut s.run_voxel, runs);
+        grow(&mut s.voxel_sum, runs);
+        grow(&mut s.voxel_key, runs);
+        let mut counts = vec![0u32; runs];
+        let mut voxels = 0usize;
+        let mut last = u64::MAX;
+        let mut acc = [0f64; 5];
+        for i in 0..runs {
+            let (k, r) = if narrow {
                 (s.packed[i] >> idx_bits, (s.packed[i] & mask) as usize)
             } else {
                 ((s.wide[i] >> 32) as u64, s.wide[i] as u32 as usize)
+            };
+            let new = k != last;
+            voxels += new as usize;
+            last = k;
+            let (p0, p1) = (s.run_prefix[r], s.run_prefix[r + 1]);
+            let c = (s.run_start[r + 1] - s.run_start[r]) as f64;
+            let run = [p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2], p1[3] - p0[3], c];
+            for a in 0..5 {
+                acc[a] = if new { run[a] } else { acc[a] + run[a] };
             }
+            let v = voxels - 1;
+            s.run_voxel[r] = v as u32;
+            s.voxel_sum[v] = [acc[0], acc[1], acc[2], acc[3]];
+            counts[v] = acc[4] as u32;
+            s.voxel_key[v] = k;
+        }
+        counts.truncate(voxels);
+        let sums = &s.voxel_sum[..voxels];
+        let centroids = sums
+            .iter()
+            .zip(&counts)
+            .map(|(m, &c)| {
+                let c = c as f64;
+                [(m[0] / c) as f32, (m[1] / c) as f32, (m[2] / c) as f32]
+            })
+            .collect();
+        let intensity = match intensity {
+            Some(_) => sums.iter().zip(&counts).map(|(m, &c)| (m[3] / c as f64) as f32).collect(),
+            None => Vec::new(),
         };
-        // Voxels in key order: sums over their runs and each run's voxel.
-        s.run_voxel.clear();
-        s.run_voxel.resize(runs, 0);
-        let mut i = 0;
-        while i < runs {
-            let k = sorted(i).0;
-            let v = grid.centroids.len() as u32;
-            let (mut sum, mut count) = ([0f64; 4], 0u32);
-            while i < runs {
-                let (ki, r) = sorted(i);
-                if ki != k {
-                    break;
-                }
-                for a in 0..4 {
-                    sum[a] += s.run_sum[r][a];
-                }
-                count += s.run_start[r + 1] - s.run_start[r];
-                s.run_voxel[r] = v;
-                i += 1;
-            }
-            let c = count as f64;
-            grid.centroids.push([(sum[0] / c) as f32, (sum[1] / c) as f32, (sum[2] / c) as f32]);
-            if intensity.is_some() {
-                grid.intensity.push((sum[3] / c) as f32);
-            }
-            grid.counts.push(count);
-            let mask = |bits: u32| (1u64 << bits) - 1;
-            grid.cells.push([
-                (k >> sy) as i32 + b.min[0],
-                ((k >> sz) & mask(b.bits[1])) as i32 + b.min[1],
-                (k & mask(b.bits[2])) as i32 + b.min[2],
-            ]);
-        }
-        for pv in grid.point_voxel.iter_mut() {
-            *pv = s.run_voxel[*pv as usize];
-        }
-        grid
+        let cells = s.voxel_key[..voxels].iter().map(|&k| b.cell(k)).collect();
+        let point_voxel = s.point_run[..n].iter().map(|&r| s.run_voxel[r as usize]).collect();
+        VoxelGrid { size, centroids, intensity, counts, point_voxel, cells, group_shift: b.shift }
     }
 
-    /// The dense and the global grid of the same points. Where the global size is a power-of-two
-    /// multiple of the dense one (0.2 = 2 x 0.1 m), the global grid is [`VoxelGrid::coarsen`]ed from
-    /// the dense voxels instead of binning every point again: the same voxels, each global voxel the
-    /// union of whole dense voxels, in less than half the time.
+    /// The dense and the global grid of the same points: the dense one [`VoxelGrid::new_grouped`] for
+    /// the global size and the global one [`VoxelGrid::coarsen`]ed from it where the global size
+    /// is a power-of-two multiple of the dense one (0.2 = 2 x 0.1 m), instead of binning every
+    /// point again: the same voxels, each global voxel the union of a contiguous range of dense
+    /// voxels, in a fraction of the time.
     pub fn nested(
         xyz: &[[f32; 3]],
         intensity: Option<&[f32]>,
         dense: f32,
         global: f32,
     ) -> Result<(VoxelGrid, VoxelGrid)> {
-        let fine = VoxelGrid::new(xyz, intensity, dense)?;
+        let fine = VoxelGrid::new_grouped(xyz, intensity, dense, global)?;
         let coarse = fine.coarser(xyz, intensity, global)?;
         Ok((fine, coarse))
     }
@@ -290,20 +371,66 @@ impl VoxelGrid {
     /// `floor(p / size)` is this grid's cell halved (and so on) for every point: the result bins the
     /// points exactly as `VoxelGrid::new(.., size)` does, with the same voxel order. Centroids are
     /// count-weighted means of these centroids (equal to the direct ones within f32 rounding).
-    /// `None` where `size` is no such multiple.
+    /// One pass where this grid is [`VoxelGrid::new_grouped`] for `size`, else a sort of the coarse
+    /// keys. `None` where `size` is no such multiple.
     pub fn coarsen(&self, size: f32) -> Option<VoxelGrid> {
-        let factor = (size / self.size).round();
-        let exact = (2.0..1024.0).contains(&factor)
-            && (factor as u32).is_power_of_two()
-            && (1.0 / size) * factor == 1.0 / self.size;
-        if !exact {
-            return None;
-        }
-        let mut grid = VoxelGrid { size, ..Default::default() };
+        let shift = exact_shift(self.size, size)?;
         if self.is_empty() {
-            return Some(grid);
+            return Some(VoxelGrid { size, ..Default::default() });
         }
-        let shift = (factor as u32).trailing_zeros();
+        // Fine voxels in coarse-key order: as they are where this grid is grouped for `size`.
+        let order = if self.group_shift == shift { None } else { Some(self.coarse_order(shift)?) };
+        let at = |i: usize| order.as_ref().map_or(i, |o| o[i] as usize);
+        let m = self.len();
+        let with_intensity = !self.intensity.is_empty();
+        // Running sums restarted at each new coarse cell and stored at every fine voxel (the coarse
+        // voxel's last store is its sum), without data-dependent branches.
+        let mut sums = vec![[0f64; 5]; m];
+        let mut cells = vec![[0i32; 3]; m];
+        let mut fine_to_coarse = vec![0u32; m];
+        let (mut coarse, mut last, mut acc) = (0usize, [i32::MIN; 3], [0f64; 5]);
+        for i in 0..m {
+            let v = at(i);
+            let cell = self.cells[v].map(|x| x >> shift);
+            let new = cell != last;
+            coarse += new as usize;
+            last = cell;
+            let n = self.counts[v] as f64;
+            let c = self.centroids[v];
+            let w = [
+                c[0] as f64 * n,
+                c[1] as f64 * n,
+                c[2] as f64 * n,
+                self.intensity.get(v).map_or(0.0, |&x| x as f64 * n),
+                n,
+            ];
+            for a in 0..5 {
+                acc[a] = if new { w[a] } else { acc[a] + w[a] };
+            }
+            sums[coarse - 1] = acc;
+            cells[coarse - 1] = cell;
+            fine_to_coarse[v] = coarse as u32 - 1;
+        }
+        sums.truncate(coarse);
+        cells.truncate(coarse);
+        let grid = VoxelGrid {
+            size,
+            centroids: sums
+                .iter()
+                .map(|m| [(m[0] / m[4]) as f32, (m[1] / m[4]) as f32, (m[2] / m[4]) as f32])
+                .collect(),
+            intensity: if with_intensity { sums.iter().map(|m| (m[3] / m[4]) as f32).collect() } else { Vec::new() },
+            counts: sums.iter().map(|m| m[4] as u32).collect(),
+            point_voxel: self.point_voxel.iter().map(|&v| fine_to_coarse[v as usize]).collect(),
+            cells,
+            group_shift: 0,
+        };
+        Some(grid)
+    }
+
+    /// This grid's voxels ordered by their cells shifted right by `shift` (x-major), stably;
+    /// `None` where those keys and a voxel index do not fit one u64 (never for a real scan).
+    fn coarse_order(&self, shift: u32) -> Option<Vec<u32>> {
         let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
         for c in &self.cells {
             for a in 0..3 {
@@ -312,55 +439,22 @@ impl VoxelGrid {
             }
         }
         let bits: [u32; 3] = std::array::from_fn(|a| 64 - ((hi[a] as i64 - lo[a] as i64) as u64).leading_zeros());
-        let (sy, sz) = (bits[1] + bits[2], bits[2]);
-        let key_of = |c: &[i32; 3]| -> u64 {
-            let d = |a: usize| ((c[a] >> shift) - lo[a]) as u32 as u64;
-            (d(0) << sy) | (d(1) << sz) | d(2)
-        };
-        let key_bits = bits.iter().sum::<u32>();
-        // (coarse key, fine voxel) pairs packed in one u64 (the key has at most the fine key's bits
-        // less one an axis, and the fine key plus a voxel index fit 64 bits for any real scan; wider
-        // ones are left to the direct build), radix sorted; the sort is stable.
+        let b = CellBounds { min: lo, bits, shift: 0 };
+        let key_bits = b.key_bits();
         let idx_bits = 64 - ((self.len() - 1) as u64).leading_zeros().min(63);
         if key_bits + idx_bits > 64 {
             return None;
         }
-        let mask = (1u64 << idx_bits) - 1;
-        let mut keyed: Vec<u64> =
-            self.cells.iter().enumerate().map(|(v, c)| (key_of(c) << idx_bits) | v as u64).collect();
+        let mut keyed: Vec<u64> = self
+            .cells
+            .iter()
+            .enumerate()
+            .map(|(v, c)| (b.key(std::array::from_fn(|a| ((c[a] >> shift) - lo[a]) as u32)) << idx_bits) | v as u64)
+            .collect();
         let mut buf = Vec::new();
         crate::radix::sort_by_key(&mut keyed, &mut buf, key_bits, |x| x >> idx_bits);
-        let mut fine_to_coarse = vec![0u32; self.len()];
-        let with_intensity = !self.intensity.is_empty();
-        let mut i = 0;
-        while i < keyed.len() {
-            let k = keyed[i] >> idx_bits;
-            let v0 = (keyed[i] & mask) as usize;
-            let id = grid.centroids.len() as u32;
-            let (mut sum, mut count) = ([0f64; 4], 0u32);
-            while i < keyed.len() && keyed[i] >> idx_bits == k {
-                let v = (keyed[i] & mask) as usize;
-                let n = self.counts[v] as f64;
-                for a in 0..3 {
-                    sum[a] += self.centroids[v][a] as f64 * n;
-                }
-                if with_intensity {
-                    sum[3] += self.intensity[v] as f64 * n;
-                }
-                count += self.counts[v];
-                fine_to_coarse[v] = id;
-                i += 1;
-            }
-            let c = count as f64;
-            grid.centroids.push([(sum[0] / c) as f32, (sum[1] / c) as f32, (sum[2] / c) as f32]);
-            if with_intensity {
-                grid.intensity.push((sum[3] / c) as f32);
-            }
-            grid.counts.push(count);
-            grid.cells.push(self.cells[v0].map(|x| x >> shift));
-        }
-        grid.point_voxel = self.point_voxel.iter().map(|&v| fine_to_coarse[v as usize]).collect();
-        Some(grid)
+        let mask = (1u64 << idx_bits) - 1;
+        Some(keyed.iter().map(|&x| (x & mask) as u32).collect())
     }
 
     pub fn len(&self) -> usize {
@@ -482,6 +576,27 @@ mod tests {
         for (a, b) in coarse.intensity.iter().zip(&direct.intensity) {
             assert!((a - b).abs() < 1e-6);
         }
+        // A dense grid grouped for 0.2 m: the same voxels as the plain one (same sums, so the same
+        // centroids exactly), numbered by 0.2 m cell first; it coarsens without a sort to the same grid.
+        let grouped = VoxelGrid::new_grouped(&xyz, Some(&intensity), 0.1, 0.2).unwrap();
+        assert_eq!((grouped.len(), grouped.group_shift, fine.group_shift), (fine.len(), 1, 0));
+        for (&a, &b) in grouped.point_voxel.iter().zip(&fine.point_voxel) {
+            let (a, b) = (a as usize, b as usize);
+            assert_eq!(
+                (grouped.centroids[a], grouped.intensity[a], grouped.counts[a], grouped.cells[a]),
+                (fine.centroids[b], fine.intensity[b], fine.counts[b], fine.cells[b])
+            );
+        }
+        let parent = |v: usize| grouped.cells[v].map(|c| c >> 1);
+        assert!((1..grouped.len()).all(|v| parent(v - 1) <= parent(v)), "ordered by the 0.2 m cell, x-major");
+        assert_ne!(grouped.point_voxel, fine.point_voxel, "numbered otherwise");
+        let from_grouped = grouped.coarsen(0.2).unwrap();
+        assert_eq!((&from_grouped.point_voxel, &from_grouped.cells), (&direct.point_voxel, &direct.cells));
+        for (a, b) in from_grouped.centroids.iter().zip(&direct.centroids) {
+            assert!((0..3).all(|k| (a[k] - b[k]).abs() <= 2e-6 * (1.0 + b[k].abs())), "{a:?} {b:?}");
+        }
+        let (nf, ng) = VoxelGrid::nested(&xyz, Some(&intensity), 0.1, 0.2).unwrap();
+        assert_eq!((nf, ng), (grouped, from_grouped));
         // Sizes that are not a power-of-two multiple are built from the points instead.
         assert!(fine.coarsen(0.3).is_none() && fine.coarsen(0.1).is_none());
         let (f2, g2) = VoxelGrid::nested(&xyz, Some(&intensity), 0.1, 0.3).unwrap();
