@@ -15,7 +15,12 @@
 //! yields d(c) and the candidates, provably complete when the reach stays inside the list's
 //! neighbourhood; otherwise a search of the [`crate::neighbors::NeighborGrid`] (a coarser one far
 //! from every voxel point, beyond the crop) gathers them. Each query of the batch then tests only
-//! the candidates, eight queries a vector step. Exact: equal to brute force, ties to the lower index.
+//! the candidates, sixteen queries a vector step with AVX-512 (eight with AVX2; the whole batch loop
+//! is compiled for the CPU's vectors). Queries beyond every voxel point (a scan's raw points
+//! outside its crop: 7.5 % of them, but before this a third of the time) skip the batches: they
+//! test the outermost voxel points only ([`OUTER_MAX`], against which their answer is provably the
+//! nearest of all, else they take a search of their own). Exact: equal to brute force, ties to the
+//! lower index.
 
 use crate::error::Result;
 use crate::neighbors::{NeighborGrid, dist2};
@@ -65,10 +70,78 @@ pub struct VoxelIndex {
     ly: Vec<f32>,
     lz: Vec<f32>,
     lid: Vec<u32>,
+    beyond: Beyond,
 }
 
 /// Column of the neighbourhood lists, metres.
 const LIST_CELL: f32 = 1.5;
+
+/// Most voxel points in [`Beyond`]'s list.
+const OUTER_MAX: usize = 256;
+
+/// The queries beyond every voxel point (the raw points outside a scan's crop): farther from the
+/// centre of the voxel points' xy bounding box than any voxel point. Their nearest is almost
+/// always one of the outermost voxel points, which are few: each such query tests this list, and
+/// the answer is exact when no other voxel point can be as near: its distance is below the query's
+/// xy distance from the centre less the largest xy distance of a voxel point not in the list.
+#[derive(Debug, Clone, Default)]
+struct Beyond {
+    centre: [f32; 2],
+    /// Squared largest xy distance of a voxel point from the centre.
+    reach2: f32,
+    /// Largest xy distance from the centre of a voxel point not in the list (-inf: none).
+    inner: f32,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    id: Vec<u32>,
+}
+
+impl Beyond {
+    fn new(points: &[[f32; 3]], lo: [f32; 3], hi: [f32; 3]) -> Beyond {
+        let centre = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5];
+        let r2 = |p: &[f32; 3]| {
+            let (dx, dy) = (p[0] - centre[0], p[1] - centre[1]);
+            dx * dx + dy * dy
+        };
+        let mut order: Vec<u32> = (0..points.len() as u32).collect();
+        let take = order.len().min(OUTER_MAX);
+        if order.len() > take {
+            // Outermost first.
+            order.select_nth_unstable_by(take, |&a, &b| r2(&points[b as usize]).total_cmp(&r2(&points[a as usize])));
+        }
+        let inner2 = order[take..].iter().map(|&i| r2(&points[i as usize])).fold(f32::NEG_INFINITY, f32::max);
+        let mut b = Beyond {
+            centre,
+            reach2: points.iter().map(r2).fold(0.0, f32::max),
+            inner: if inner2 >= 0.0 { inner2.sqrt() } else { f32::NEG_INFINITY },
+            ..Default::default()
+        };
+        for &i in &order[..take] {
+            let p = points[i as usize];
+            b.x.push(p[0]);
+            b.y.push(p[1]);
+            b.z.push(p[2]);
+            b.id.push(i);
+        }
+        b
+    }
+
+    #[inline(always)]
+    fn holds(&self, q: [f32; 3]) -> bool {
+        let (dx, dy) = (q[0] - self.centre[0], q[1] - self.centre[1]);
+        dx * dx + dy * dy > self.reach2
+    }
+
+    /// Whether a nearest at squared distance `d2` among the list is the nearest of all for q.
+    #[inline(always)]
+    fn certain(&self, q: [f32; 3], d2: f32) -> bool {
+        let (dx, dy) = (q[0] - self.centre[0], q[1] - self.centre[1]);
+        let rq = (dx * dx + dy * dy).sqrt();
+        let slack = 1e-5 * (1.0 + rq + self.inner.max(0.0));
+        d2.sqrt() + slack < rq - self.inner
+    }
+}
 
 impl VoxelIndex {
     pub fn new(points: &[[f32; 3]]) -> Result<VoxelIndex> {
@@ -85,16 +158,17 @@ impl VoxelIndex {
             std::array::from_fn(|a| (((p[a] - lo[a]) / LIST_CELL) as usize).min(n[a] - 1))
         };
         let mut start = vec![0u32; n[0] * n[1] + 1];
-        let targets = |c: [usize; 2], f: &mut dyn FnMut(usize)| {
+        #[inline(always)]
+        fn targets(n: [usize; 2], c: [usize; 2], mut f: impl FnMut(usize)) {
             for ix in c[0].saturating_sub(1)..=(c[0] + 1).min(n[0] - 1) {
                 for iy in c[1].saturating_sub(1)..=(c[1] + 1).min(n[1] - 1) {
                     f(ix * n[1] + iy);
                 }
             }
-        };
+        }
         let cols: Vec<[usize; 2]> = points.iter().map(col).collect();
         for &c in &cols {
-            targets(c, &mut |t| start[t + 1] += 1);
+            targets(n, c, |t| start[t + 1] += 1);
         }
         // Each list padded to whole blocks of eight with points at infinity.
         let mut acc = 0u32;
@@ -108,7 +182,7 @@ impl VoxelIndex {
         let mut lid = vec![u32::MAX; total];
         let mut fill = start.clone();
         for (i, (&c, p)) in cols.iter().zip(points).enumerate() {
-            targets(c, &mut |t| {
+            targets(n, c, |t| {
                 let j = fill[t] as usize;
                 fill[t] += 1;
                 (lx[j], ly[j], lz[j], lid[j]) = (p[0], p[1], p[2], i as u32);
@@ -125,6 +199,7 @@ impl VoxelIndex {
             ly,
             lz,
             lid,
+            beyond: Beyond::new(points, lo, hi),
         })
     }
 
@@ -173,7 +248,23 @@ impl VoxelIndex {
             return out;
         }
         const CHUNK: usize = 8192;
-        out.par_chunks_mut(CHUNK).zip(queries.par_chunks(CHUNK)).for_each(|(o, q)| Batches::new(self).run(q, o));
+        out.par_chunks_mut(CHUNK).zip(queries.par_chunks(CHUNK)).for_each(|(o, q)| {
+            let mut b = Batches::new(self);
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked just above).
+                    unsafe { run_avx512(&mut b, q, o) };
+                    return;
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above).
+                    unsafe { run_avx2(&mut b, q, o) };
+                    return;
+                }
+            }
+            b.run::<8>(q, o);
+        });
         out
     }
 
@@ -209,6 +300,20 @@ impl VoxelIndex {
     }
 }
 
+/// [`Batches::run`] compiled for AVX-512 (sixteen queries a vector step).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn run_avx512(b: &mut Batches, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+    b.run::<16>(queries, out)
+}
+
+/// [`Batches::run`] compiled for AVX2 (eight queries a vector step).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn run_avx2(b: &mut Batches, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+    b.run::<8>(queries, out)
+}
+
 /// A batch's queries and candidates, structure-of-arrays, and each query's best so far.
 struct Batches<'a> {
     index: &'a VoxelIndex,
@@ -218,11 +323,13 @@ struct Batches<'a> {
     cz: Vec<f32>,
     cid: Vec<u32>,
     tmp: Vec<f32>,
-    qx: Vec<f32>,
-    qy: Vec<f32>,
-    qz: Vec<f32>,
-    best_d: Vec<f32>,
-    best_i: Vec<u32>,
+    qx: [f32; BATCH_MAX],
+    qy: [f32; BATCH_MAX],
+    qz: [f32; BATCH_MAX],
+    best_d: [f32; BATCH_MAX],
+    best_i: [u32; BATCH_MAX],
+    /// Queries beyond every voxel point, left for [`Batches::solve_beyond`].
+    far: Vec<u32>,
 }
 
 impl<'a> Batches<'a> {
@@ -235,17 +342,19 @@ impl<'a> Batches<'a> {
             cz: Vec::new(),
             cid: Vec::new(),
             tmp: Vec::new(),
-            qx: Vec::new(),
-            qy: Vec::new(),
-            qz: Vec::new(),
-            best_d: Vec::new(),
-            best_i: Vec::new(),
+            qx: [0.0; BATCH_MAX],
+            qy: [0.0; BATCH_MAX],
+            qz: [0.0; BATCH_MAX],
+            best_d: [0.0; BATCH_MAX],
+            best_i: [0; BATCH_MAX],
+            far: Vec::new(),
         }
     }
 
     /// Every voxel point that can be the nearest of some point of the box lo..=hi, as candidates
     /// (`cx`, `cy`, `cz`, `cid`); `prev`, a voxel point near the box (the previous batch's answer),
     /// bounds the search where the lists do not serve.
+    #[inline(always)]
     fn gather(&mut self, lo: [f32; 3], hi: [f32; 3], prev: Option<u32>) {
         let ix = self.index;
         let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5, (lo[2] + hi[2]) * 0.5];
@@ -258,7 +367,7 @@ impl<'a> Batches<'a> {
         self.tmp.clear();
         self.tmp.resize((e - s).next_multiple_of(8), 0.0);
         let list = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e]);
-        let d2c = list_pass(c, lo, hi, list, &mut self.tmp);
+        let d2c = list_pass_kernel(c, lo, hi, list, &mut self.tmp);
         let dc = d2c.sqrt();
         let u = dc + h + slack;
         self.cx.clear();
@@ -306,10 +415,18 @@ impl<'a> Batches<'a> {
         }
     }
 
-    fn run(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+    #[inline(always)]
+    fn run<const L: usize>(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
         let mut prev = None;
         let mut i = 0;
+        let beyond = &self.index.beyond;
+        self.far.clear();
         while i < queries.len() {
+            if beyond.holds(queries[i]) {
+                self.far.push(i as u32);
+                i += 1;
+                continue;
+            }
             let (mut lo, mut hi) = (queries[i], queries[i]);
             let mut j = i + 1;
             // Batches far from every voxel point (beyond the crop) may be longer: their candidates
@@ -319,6 +436,9 @@ impl<'a> Batches<'a> {
             });
             while j < queries.len() && j - i < BATCH_MAX {
                 let q = queries[j];
+                if beyond.holds(q) {
+                    break;
+                }
                 let l2: [f32; 3] = std::array::from_fn(|a| lo[a].min(q[a]));
                 let h2: [f32; 3] = std::array::from_fn(|a| hi[a].max(q[a]));
                 if (0..3).any(|a| h2[a] - l2[a] > ext) {
@@ -328,47 +448,68 @@ impl<'a> Batches<'a> {
                 j += 1;
             }
             self.gather(lo, hi, prev);
-            self.solve(&queries[i..j], &mut out[i..j]);
+            self.solve::<L>(&queries[i..j], &mut out[i..j]);
             prev = Some(out[j - 1].0);
             i = j;
         }
+        self.solve_beyond::<L>(queries, out);
+    }
+
+    /// The queries beyond every voxel point (in `far`), against [`Beyond`]'s list, BATCH_MAX at a
+    /// time; the few whose answer is not certain take a search of their own.
+    #[inline(always)]
+    fn solve_beyond<const L: usize>(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+        let far = std::mem::take(&mut self.far);
+        let b = &self.index.beyond;
+        let mut uncertain = Vec::new();
+        for block in far.chunks(BATCH_MAX) {
+            let padded = self.load::<L>(block.iter().map(|&qi| queries[qi as usize]));
+            let q = (&self.qx[..padded], &self.qy[..padded], &self.qz[..padded]);
+            solve_kernel::<L>((&b.x, &b.y, &b.z, &b.id), q, (&mut self.best_d[..padded], &mut self.best_i[..padded]));
+            for (j, &qi) in block.iter().enumerate() {
+                let (d, id) = (self.best_d[j], self.best_i[j]);
+                if b.certain(queries[qi as usize], d) {
+                    out[qi as usize] = (id, d);
+                } else {
+                    uncertain.push(qi);
+                }
+            }
+        }
+        for qi in uncertain {
+            let q = queries[qi as usize];
+            self.gather(q, q, None);
+            self.solve::<L>(&[q], std::slice::from_mut(&mut out[qi as usize]));
+        }
+        self.far = far;
+    }
+
+    /// Up to BATCH_MAX queries into `qx`, `qy`, `qz`, padded to whole vectors of L lanes, with no
+    /// best yet; returns the padded length.
+    #[inline(always)]
+    fn load<const L: usize>(&mut self, queries: impl Iterator<Item = [f32; 3]>) -> usize {
+        let mut n = 0;
+        for (j, q) in queries.enumerate() {
+            (self.qx[j], self.qy[j], self.qz[j]) = (q[0], q[1], q[2]);
+            n = j + 1;
+        }
+        let padded = n.next_multiple_of(L);
+        for j in n..padded {
+            (self.qx[j], self.qy[j], self.qz[j]) = (0.0, 0.0, 0.0);
+        }
+        self.best_d[..padded].fill(f32::INFINITY);
+        self.best_i[..padded].fill(u32::MAX);
+        padded
     }
 
     /// Each query's nearest among the candidates: candidates in the outer loop, the batch's queries
-    /// (padded to whole vectors) in the inner one; a smaller (distance, index) pair replaces, so ties
-    /// keep the lower index.
-    fn solve(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
-        let n = queries.len();
-        #[cfg(target_arch = "x86_64")]
-        let wide = std::arch::is_x86_feature_detected!("avx512f");
-        #[cfg(not(target_arch = "x86_64"))]
-        let wide = false;
-        let padded = n.next_multiple_of(if wide { 16 } else { 8 });
-        for (v, a) in [(&mut self.qx, 0), (&mut self.qy, 1), (&mut self.qz, 2)] {
-            v.clear();
-            v.extend(queries.iter().map(|q| q[a]));
-            v.resize(padded, 0.0);
-        }
-        self.best_d.clear();
-        self.best_d.resize(padded, f32::INFINITY);
-        self.best_i.clear();
-        self.best_i.resize(padded, u32::MAX);
+    /// (padded to whole vectors of L lanes) in the inner one; a smaller (distance, index) pair
+    /// replaces, so ties keep the lower index.
+    #[inline(always)]
+    fn solve<const L: usize>(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
+        let padded = self.load::<L>(queries.iter().copied());
         let cand = (&self.cx[..], &self.cy[..], &self.cz[..], &self.cid[..]);
-        let (q, b) = ((&self.qx[..], &self.qy[..], &self.qz[..]), (&mut self.best_d[..], &mut self.best_i[..]));
-        #[cfg(target_arch = "x86_64")]
-        {
-            if wide {
-                // SAFETY: the CPU has AVX-512F (checked above).
-                unsafe { solve_avx512(cand, q, b) };
-            } else if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU has AVX2 (checked just above).
-                unsafe { solve_avx2(cand, q, b) };
-            } else {
-                solve_kernel::<8>(cand, q, b);
-            }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        solve_kernel::<8>(cand, q, b);
+        let q = (&self.qx[..padded], &self.qy[..padded], &self.qz[..padded]);
+        solve_kernel::<L>(cand, q, (&mut self.best_d[..padded], &mut self.best_i[..padded]));
         for ((o, &d), &i) in out.iter_mut().zip(&self.best_d).zip(&self.best_i) {
             *o = (i, d);
         }
@@ -379,24 +520,7 @@ type Queries<'a> = (&'a [f32], &'a [f32], &'a [f32]);
 
 /// One pass over a neighbourhood list (a whole number of blocks of eight): each entry's squared
 /// distance to the box lo..=hi into `box_d2`, and the least squared distance to the point c
-/// (returned). Eight lanes a step.
-fn list_pass(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], list: Queries, box_d2: &mut [f32]) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { list_pass_avx2(c, lo, hi, list, box_d2) };
-        }
-    }
-    list_pass_kernel(c, lo, hi, list, box_d2)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn list_pass_avx2(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], list: Queries, box_d2: &mut [f32]) -> f32 {
-    list_pass_kernel(c, lo, hi, list, box_d2)
-}
-
+/// (returned). Eight lanes a step (compiled within [`Batches::run`] for the CPU's vectors).
 #[inline(always)]
 fn list_pass_kernel(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], (xs, ys, zs): Queries, box_d2: &mut [f32]) -> f32 {
     let mut m = [f32::INFINITY; 8];
@@ -455,32 +579,49 @@ fn solve_kernel<const L: usize>((cx, cy, cz, cid): Candidates, (qx, qy, qz): Que
     }
 }
 
-/// [`solve_kernel`] compiled for AVX2 (eight queries a step).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn solve_avx2(cand: Candidates, q: Queries, b: Best) {
-    solve_kernel::<8>(cand, q, b)
-}
-
-/// [`solve_kernel`] compiled for AVX-512 (sixteen queries a step).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn solve_avx512(cand: Candidates, q: Queries, b: Best) {
-    solve_kernel::<16>(cand, q, b)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// Deterministic uniform numbers in [0, 1).
+    fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut s = seed;
+        move || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        }
+    }
+
+    /// A lopsided cloud: a dense blob near the centre and the outermost points all on one side, so
+    /// that queries beyond every point on the other side have an inner point as their nearest and
+    /// the outer list cannot certify them (they take the search of their own).
+    #[test]
+    fn queries_beyond_every_point_are_exact_also_where_the_outer_list_cannot_tell() {
+        let mut r = uniform(5);
+        let mut pts: Vec<[f32; 3]> = (0..600).map(|_| [r() * 4.0 - 2.0, r() * 4.0 - 2.0, r()]).collect();
+        pts.extend((0..400).map(|_| [18.0 + r() * 2.0, r() * 40.0 - 20.0, r()]));
+        pts.push([-20.0, 0.0, 0.0]);
+        let index = VoxelIndex::new(&pts).unwrap();
+        let queries: Vec<[f32; 3]> = (0..400)
+            .map(|i| {
+                let t = i as f32 / 400.0 * std::f32::consts::TAU;
+                let rad = 35.0 + (i % 7) as f32 * 9.0;
+                [rad * t.cos(), rad * t.sin(), 1.5]
+            })
+            .collect();
+        assert!(queries.iter().all(|&q| index.beyond.holds(q)));
+        for (q, &(i, d2)) in queries.iter().zip(&index.nearest(&queries)) {
+            let best = (0..pts.len())
+                .map(|j| (dist2(*q, pts[j]), j as u32))
+                .fold((f32::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+            assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
+        }
+    }
+
     #[test]
     fn nearest_points_equal_brute_force_along_a_ring_like_path() {
         // Voxel points scattered on a plane; queries walk circles like a scan's rings, plus far points.
-        let mut s = 99u64;
-        let mut r = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut r = uniform(99);
         let pts: Vec<[f32; 3]> = (0..800).map(|_| [r() * 40.0 - 20.0, r() * 40.0 - 20.0, r() * 2.0]).collect();
         let mut queries = Vec::new();
         for ring in 0..8 {
