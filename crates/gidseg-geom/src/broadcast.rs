@@ -14,7 +14,7 @@
 //! around it in one contiguous list: one vectorised pass over the list of the batch's centre column
 //! yields d(c) and the candidates, provably complete when the reach stays inside the list's
 //! neighbourhood; otherwise a search of the [`crate::neighbors::NeighborGrid`] (a coarser one far
-//! from every voxel point, beyond the crop) gathers them. Each query of the batch then tests only
+//! from every voxel point) gathers them. Each query of the batch then tests only
 //! the candidates, sixteen queries a vector step with AVX-512 (eight with AVX2; the whole batch loop
 //! is compiled for the CPU's vectors). Queries beyond every voxel point (a scan's raw points
 //! outside its crop: 7.5 % of them, but before this a third of the time) skip the batches: they
@@ -113,7 +113,8 @@ impl Beyond {
         let inner2 = order[take..].iter().map(|&i| r2(&points[i as usize])).fold(f32::NEG_INFINITY, f32::max);
         let mut b = Beyond {
             centre,
-            reach2: points.iter().map(r2).fold(0.0, f32::max),
+            // The outermost point is in the list.
+            reach2: order[..take].iter().map(|&i| r2(&points[i as usize])).fold(0.0, f32::max),
             inner: if inner2 >= 0.0 { inner2.sqrt() } else { f32::NEG_INFINITY },
             ..Default::default()
         };
@@ -429,8 +430,8 @@ impl<'a> Batches<'a> {
             }
             let (mut lo, mut hi) = (queries[i], queries[i]);
             let mut j = i + 1;
-            // Batches far from every voxel point (beyond the crop) may be longer: their candidates
-            // lie in a thin shell anyway.
+            // Batches far from every voxel point (in gaps between them) may be longer: their
+            // candidates lie in a thin shell anyway.
             let ext = prev.map_or(BATCH_EXTENT, |p: u32| {
                 (0.25 * dist2(queries[i], self.index.points[p as usize]).sqrt()).clamp(BATCH_EXTENT, 4.0 * BATCH_EXTENT)
             });

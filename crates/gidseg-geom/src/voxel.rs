@@ -159,10 +159,11 @@ impl CellBounds {
     }
 }
 
+/// The bounds and key layout for grouping by `shift`, or plain (shift 0) where a grouped key would
+/// not fit 64 bits (it holds up to 3 bits more).
 fn cell_bounds(xyz: &[[f32; 3]], inv: f32, shift: u32) -> Result<CellBounds> {
     let (lo, hi) = bounds(xyz).ok_or_else(|| first_bad(xyz))?;
-    let mut min = [0i32; 3];
-    let mut bits = [0u32; 3];
+    let mut cells = [(0f32, 0f32); 3];
     for a in 0..3 {
         // floor(p * inv) is monotonic in p, so the bounds of the cells are the cells of the bounds.
         let (c0, c1) = ((lo[a] * inv).floor(), (hi[a] * inv).floor());
@@ -172,13 +173,20 @@ fn cell_bounds(xyz: &[[f32; 3]], inv: f32, shift: u32) -> Result<CellBounds> {
                 format!("extent {}..{} m on axis {a} is too large for {} m voxels", lo[a], hi[a], 1.0 / inv),
             ));
         }
-        // Rounded down to a multiple of 2^shift (towards minus infinity), so that the group
-        // cell of a cell is its arithmetic shift, less a constant.
-        min[a] = (c0 as i32) & !((1i32 << shift) - 1);
-        let span = ((c1 as i64 - min[a] as i64) as u64) >> shift;
-        bits[a] = 64 - span.leading_zeros();
+        cells[a] = (c0, c1);
     }
-    let b = CellBounds { min, bits, shift };
+    let layout = |shift: u32| {
+        let mut b = CellBounds { min: [0; 3], bits: [0; 3], shift };
+        for (a, &(c0, c1)) in cells.iter().enumerate() {
+            // Rounded down to a multiple of 2^shift (towards minus infinity), so that the group
+            // cell of a cell is its arithmetic shift, less a constant.
+            b.min[a] = (c0 as i32) & !((1i32 << shift) - 1);
+            let span = ((c1 as i64 - b.min[a] as i64) as u64) >> shift;
+            b.bits[a] = 64 - span.leading_zeros();
+        }
+        b
+    };
+    let b = Some(layout(shift)).filter(|b| b.key_bits() <= 64).unwrap_or_else(|| layout(0));
     if b.key_bits() > 64 {
         return Err(Error::input(
             "",
@@ -207,13 +215,10 @@ impl VoxelGrid {
     /// [`VoxelGrid::new`] with the voxels ordered for a later [`VoxelGrid::coarsen`] to
     /// `group_size`: by the `group_size` cell first, then by the cell within it, so that each
     /// coarse voxel is a contiguous range of these. The same voxels as `new` gives, numbered
-    /// otherwise; plain key order where `group_size` is not an exact power-of-two multiple of `size`.
+    /// otherwise; plain key order (`group_shift` 0) where `group_size` is not an exact power-of-two
+    /// multiple of `size` or the grouped key would not fit 64 bits.
     pub fn new_grouped(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, group_size: f32) -> Result<VoxelGrid> {
-        match exact_shift(size, group_size) {
-            // A grouped key holds up to 3 bits more than a plain one; where it does not fit, plain.
-            Some(shift) => Self::with_shift(xyz, intensity, size, shift).or_else(|_| Self::new(xyz, intensity, size)),
-            None => Self::new(xyz, intensity, size),
-        }
+        Self::with_shift(xyz, intensity, size, exact_shift(size, group_size).unwrap_or(0))
     }
 
     fn with_shift(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, shift: u32) -> Result<VoxelGrid> {
@@ -381,15 +386,15 @@ impl VoxelGrid {
         // Fine voxels in coarse-key order: as they are where this grid is grouped for `size`.
         let order = if self.group_shift == shift { None } else { Some(self.coarse_order(shift)?) };
         let at = |i: usize| order.as_ref().map_or(i, |o| o[i] as usize);
-        let m = self.len();
+        let fine = self.len();
         let with_intensity = !self.intensity.is_empty();
         // Running sums restarted at each new coarse cell and stored at every fine voxel (the coarse
         // voxel's last store is its sum), without data-dependent branches.
-        let mut sums = vec![[0f64; 5]; m];
-        let mut cells = vec![[0i32; 3]; m];
-        let mut fine_to_coarse = vec![0u32; m];
+        let mut sums = vec![[0f64; 5]; fine];
+        let mut cells = vec![[0i32; 3]; fine];
+        let mut fine_to_coarse = vec![0u32; fine];
         let (mut coarse, mut last, mut acc) = (0usize, [i32::MIN; 3], [0f64; 5]);
-        for i in 0..m {
+        for i in 0..fine {
             let v = at(i);
             let cell = self.cells[v].map(|x| x >> shift);
             let new = cell != last;
@@ -648,5 +653,11 @@ mod tests {
         }
         // Key order is x-major.
         assert!(g.centroids.windows(2).all(|w| w[0][0] <= w[1][0]));
+        // Cells 1..=2^21 an axis: 63 key bits plain, 66 grouped (the group cells keep 21 bits, as
+        // the lowest cell rounds down to even): a grouped grid falls back to plain key order.
+        let far = [[1.5f32; 3], [2_097_152.5; 3]];
+        let g = VoxelGrid::new_grouped(&far, None, 1.0, 2.0).unwrap();
+        assert_eq!(g.group_shift, 0);
+        assert_eq!(g, VoxelGrid::new(&far, None, 1.0).unwrap());
     }
 }
