@@ -118,6 +118,8 @@ impl Beyond {
             inner: if inner2 >= 0.0 { inner2.sqrt() } else { f32::NEG_INFINITY },
             ..Default::default()
         };
+        // In increasing index order, as the kernel takes candidates.
+        order[..take].sort_unstable();
         for &i in &order[..take] {
             let p = points[i as usize];
             b.x.push(p[0]);
@@ -356,7 +358,7 @@ impl<'a> Batches<'a> {
     /// (`cx`, `cy`, `cz`, `cid`); `prev`, a voxel point near the box (the previous batch's answer),
     /// bounds the search where the lists do not serve.
     #[inline(always)]
-    fn gather(&mut self, lo: [f32; 3], hi: [f32; 3], prev: Option<u32>) {
+    fn gather<const L: usize>(&mut self, lo: [f32; 3], hi: [f32; 3], prev: Option<u32>) {
         let ix = self.index;
         let c = [(lo[0] + hi[0]) * 0.5, (lo[1] + hi[1]) * 0.5, (lo[2] + hi[2]) * 0.5];
         let h = 0.5 * dist2(lo, hi).sqrt();
@@ -376,21 +378,16 @@ impl<'a> Batches<'a> {
         self.cz.clear();
         self.cid.clear();
         if dc + slack <= margin_c && u + slack <= margin_box {
-            let u2 = u * u;
-            for (b, d8) in self.tmp.chunks_exact(8).enumerate() {
-                let mut mask = 0u32;
-                for (l, &d) in d8.iter().enumerate() {
-                    mask |= ((d <= u2) as u32) << l;
-                }
-                while mask != 0 {
-                    let j = s + b * 8 + mask.trailing_zeros() as usize;
-                    mask &= mask - 1;
-                    self.cx.push(ix.lx[j]);
-                    self.cy.push(ix.ly[j]);
-                    self.cz.push(ix.lz[j]);
-                    self.cid.push(ix.lid[j]);
-                }
+            let n = e - s;
+            let src = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e], &ix.lid[s..e]);
+            let dst = (&mut self.cx, &mut self.cy, &mut self.cz, &mut self.cid);
+            #[cfg(target_arch = "x86_64")]
+            if L == 16 {
+                // SAFETY: L = 16 only in [`run_avx512`]'s code, on a CPU with AVX-512F.
+                unsafe { compact_avx512(&self.tmp[..n], u * u, src, dst) };
+                return;
             }
+            compact(&self.tmp[..n], u * u, src, dst);
             return;
         }
         // Slow path: a grid search bounded by the previous answer (or a coarse nearest search).
@@ -401,6 +398,8 @@ impl<'a> Batches<'a> {
         let u = d + h + slack;
         let grid = if u > 4.0 * FINE_CELL { &ix.coarse } else { &ix.fine };
         grid.within_box(lo, hi, u * u, &mut self.found);
+        // Candidates in increasing index order, as the kernel takes them.
+        self.found.sort_unstable_by_key(|&(i, _)| i);
         // With the exact d(c) (c's nearest is among the candidates), keep those within the tighter reach.
         let dc = self.found.iter().map(|&(i, _)| dist2(c, ix.points[i as usize])).fold(f32::INFINITY, f32::min);
         let u = dc.sqrt() + h + slack;
@@ -448,7 +447,7 @@ impl<'a> Batches<'a> {
                 (lo, hi) = (l2, h2);
                 j += 1;
             }
-            self.gather(lo, hi, prev);
+            self.gather::<L>(lo, hi, prev);
             self.solve::<L>(&queries[i..j], &mut out[i..j]);
             prev = Some(out[j - 1].0);
             i = j;
@@ -478,7 +477,7 @@ impl<'a> Batches<'a> {
         }
         for qi in uncertain {
             let q = queries[qi as usize];
-            self.gather(q, q, None);
+            self.gather::<L>(q, q, None);
             self.solve::<L>(&[q], std::slice::from_mut(&mut out[qi as usize]));
         }
         self.far = far;
@@ -503,8 +502,8 @@ impl<'a> Batches<'a> {
     }
 
     /// Each query's nearest among the candidates: candidates in the outer loop, the batch's queries
-    /// (padded to whole vectors of L lanes) in the inner one; a smaller (distance, index) pair
-    /// replaces, so ties keep the lower index.
+    /// (padded to whole vectors of L lanes) in the inner one; the candidates in increasing index
+    /// order, so ties keep the lower index.
     #[inline(always)]
     fn solve<const L: usize>(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
         let padded = self.load::<L>(queries.iter().copied());
@@ -518,6 +517,72 @@ impl<'a> Batches<'a> {
 }
 
 type Queries<'a> = (&'a [f32], &'a [f32], &'a [f32]);
+type Dest<'a> = (&'a mut Vec<f32>, &'a mut Vec<f32>, &'a mut Vec<f32>, &'a mut Vec<u32>);
+
+/// The list entries (`src`) whose squared box distance `d` is within `u2`, in list order, into
+/// the (empty) candidate vectors: every entry written, the next slot taken only where it is kept,
+/// so that no branch depends on the data.
+#[inline(always)]
+fn compact(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid): Dest) {
+    let n = d.len();
+    cx.resize(n, 0.0);
+    cy.resize(n, 0.0);
+    cz.resize(n, 0.0);
+    cid.resize(n, 0);
+    let mut m = 0;
+    for j in 0..n {
+        (cx[m], cy[m], cz[m], cid[m]) = (lx[j], ly[j], lz[j], lid[j]);
+        m += (d[j] <= u2) as usize;
+    }
+    cx.truncate(m);
+    cy.truncate(m);
+    cz.truncate(m);
+    cid.truncate(m);
+}
+
+/// [`compact`] sixteen entries a step with compressing stores.
+///
+/// # Safety
+/// The CPU must have AVX-512F; the slices of `src` must be at least as long as `d`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn compact_avx512(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid): Dest) {
+    use std::arch::x86_64::*;
+    let n = d.len();
+    debug_assert!(lx.len() >= n && ly.len() >= n && lz.len() >= n && lid.len() >= n);
+    for v in [&mut *cx, &mut *cy, &mut *cz] {
+        v.clear();
+        v.reserve(n);
+    }
+    cid.clear();
+    cid.reserve(n);
+    let reach = _mm512_set1_ps(u2);
+    let (mut m, mut j) = (0usize, 0usize);
+    while j < n {
+        let lanes: __mmask16 = if n - j >= 16 { u16::MAX } else { (1u16 << (n - j)) - 1 };
+        // SAFETY: the masked loads read lanes below n only; the compressing stores write
+        // keep.count_ones() lanes from m, and m + kept <= n, within the reserved capacity.
+        unsafe {
+            let keep =
+                _mm512_mask_cmp_ps_mask::<_CMP_LE_OQ>(lanes, _mm512_maskz_loadu_ps(lanes, d.as_ptr().add(j)), reach);
+            for (src, dst) in [(lx, &mut *cx), (ly, &mut *cy), (lz, &mut *cz)] {
+                let v = _mm512_maskz_loadu_ps(lanes, src.as_ptr().add(j));
+                _mm512_mask_compressstoreu_ps(dst.as_mut_ptr().add(m), keep, v);
+            }
+            let id = _mm512_maskz_loadu_epi32(lanes, lid.as_ptr().add(j) as *const i32);
+            _mm512_mask_compressstoreu_epi32(cid.as_mut_ptr().add(m) as *mut i32, keep, id);
+            m += keep.count_ones() as usize;
+        }
+        j += 16;
+    }
+    // SAFETY: the first m slots of each were written above, within capacity.
+    unsafe {
+        cx.set_len(m);
+        cy.set_len(m);
+        cz.set_len(m);
+        cid.set_len(m);
+    }
+}
 
 /// One pass over a neighbourhood list (a whole number of blocks of eight): each entry's squared
 /// distance to the box lo..=hi into `box_d2`, and the least squared distance to the point c
@@ -548,10 +613,15 @@ type Candidates<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [u32]);
 type Best<'a> = (&'a mut [f32], &'a mut [u32]);
 
 /// The inner loop of [`Batches::solve`], in plain Rust that the compiler vectorises: eight queries
-/// a block, held in registers while every candidate passes. Distances are [`dist2`]'s formula (no
-/// fused multiply-add, so every path rounds alike).
+/// a block, held in registers while every candidate passes. The candidates come in increasing
+/// index order (every list is), so a strictly smaller distance alone replaces and ties keep the
+/// lower index. Distances are [`dist2`]'s formula (no fused multiply-add, so every path rounds
+/// alike).
 #[inline(always)]
 fn solve_kernel<const L: usize>((cx, cy, cz, cid): Candidates, (qx, qy, qz): Queries, (bd, bi): Best) {
+    debug_assert!(cid.windows(2).all(|w| w[0] < w[1]), "candidates in increasing index order");
+    let Some((&c0, rest)) = cid.split_first() else { return };
+    let first = [cx[0], cy[0], cz[0]];
     for ((((x8, y8), z8), d8), i8) in qx
         .chunks_exact(L)
         .zip(qy.chunks_exact(L))
@@ -562,15 +632,19 @@ fn solve_kernel<const L: usize>((cx, cy, cz, cid): Candidates, (qx, qy, qz): Que
         let x: [f32; L] = x8.try_into().expect("L lanes");
         let y: [f32; L] = y8.try_into().expect("L lanes");
         let z: [f32; L] = z8.try_into().expect("L lanes");
-        let mut d: [f32; L] = (&*d8).try_into().expect("L lanes");
-        let mut i: [u32; L] = (&*i8).try_into().expect("L lanes");
-        for (((&px, &py), &pz), &ci) in cx.iter().zip(cy).zip(cz).zip(cid) {
-            let p = [px, py, pz];
+        let mut d = [0f32; L];
+        for l in 0..L {
+            let (dx, dy, dz) = (x[l] - first[0], y[l] - first[1], z[l] - first[2]);
+            d[l] = dx * dx + dy * dy + dz * dz;
+        }
+        let mut i = [c0; L];
+        for (((&px, &py), &pz), &ci) in cx[1..].iter().zip(&cy[1..]).zip(&cz[1..]).zip(rest) {
             for l in 0..L {
-                let (dx, dy, dz) = (x[l] - p[0], y[l] - p[1], z[l] - p[2]);
+                let (dx, dy, dz) = (x[l] - px, y[l] - py, z[l] - pz);
                 let e = dx * dx + dy * dy + dz * dz;
-                let better = (e < d[l]) | ((e == d[l]) & (ci < i[l]));
-                let mask = (better as u32).wrapping_neg();
+                // A bit blend, not `if`: that keeps d in a register (an `if` compiles to a
+                // masked store to the stack, twice as slow).
+                let mask = ((e < d[l]) as u32).wrapping_neg();
                 d[l] = f32::from_bits((e.to_bits() & mask) | (d[l].to_bits() & !mask));
                 i[l] = (ci & mask) | (i[l] & !mask);
             }
@@ -645,6 +719,11 @@ mod tests {
             }
             assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
         }
+        // The portable batch loop (eight lanes, branch-free compaction) gives what the dispatched
+        // one (AVX-512 here, where the CPU has it) does.
+        let mut portable = vec![(0u32, f32::INFINITY); queries.len()];
+        Batches::new(&index).run::<8>(&queries, &mut portable);
+        assert_eq!(portable, got);
         let labels: Vec<u16> = (0..pts.len() as u16).map(|i| i % 7).collect();
         let (l, stats) = index.broadcast(&labels, &queries, 5.0, Fallback::Ignore);
         let beyond = got.iter().filter(|&&(_, d2)| d2 > 25.0).count();
