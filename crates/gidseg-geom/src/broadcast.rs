@@ -10,7 +10,7 @@
 //! Speed: a scan's points come ring by ring, so consecutive points are close. They are taken in
 //! batches whose bounding box stays within 1 m. For a batch with centre c and half-diagonal h, every
 //! query has a voxel point within h + d(c) (d(c): c's nearest distance), so its nearest lies within
-//! that of the box. [`VoxelIndex`] keeps, per 1.5 m xy column, the voxel points of the 3 x 3 columns
+//! that of the box. [`VoxelIndex`] keeps, per 2 m xy column, the voxel points of the 3 x 3 columns
 //! around it in one contiguous list: one vectorised pass over the list of the batch's centre column
 //! yields d(c) and the candidates, provably complete when the reach stays inside the list's
 //! neighbourhood; otherwise a search of the [`crate::neighbors::NeighborGrid`] (a coarser one far
@@ -74,7 +74,7 @@ pub struct VoxelIndex {
 }
 
 /// Column of the neighbourhood lists, metres.
-const LIST_CELL: f32 = 1.5;
+const LIST_CELL: f32 = 2.0;
 
 /// Most voxel points in [`Beyond`]'s list.
 const OUTER_MAX: usize = 256;
@@ -173,10 +173,10 @@ impl VoxelIndex {
         for &c in &cols {
             targets(n, c, |t| start[t + 1] += 1);
         }
-        // Each list padded to whole blocks of eight with points at infinity.
+        // Each list padded to whole blocks of sixteen with points at infinity.
         let mut acc = 0u32;
         for s in start.iter_mut() {
-            acc += s.next_multiple_of(8);
+            acc += s.next_multiple_of(16);
             *s = acc;
         }
         let total = acc as usize;
@@ -368,9 +368,9 @@ impl<'a> Batches<'a> {
         // in the list when the reach stays within the box's margin.
         let (s, e, margin_box, margin_c) = ix.list_for(lo, hi);
         self.tmp.clear();
-        self.tmp.resize((e - s).next_multiple_of(8), 0.0);
+        self.tmp.resize(e - s, 0.0);
         let list = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e]);
-        let d2c = list_pass_kernel(c, lo, hi, list, &mut self.tmp);
+        let d2c = list_pass_kernel::<L>(c, lo, hi, list, &mut self.tmp);
         let dc = d2c.sqrt();
         let u = dc + h + slack;
         self.cx.clear();
@@ -434,14 +434,15 @@ impl<'a> Batches<'a> {
             let ext = prev.map_or(BATCH_EXTENT, |p: u32| {
                 (0.25 * dist2(queries[i], self.index.points[p as usize]).sqrt()).clamp(BATCH_EXTENT, 4.0 * BATCH_EXTENT)
             });
-            while j < queries.len() && j - i < BATCH_MAX {
+            let end = queries.len().min(i + BATCH_MAX);
+            while j < end {
                 let q = queries[j];
-                if beyond.holds(q) {
-                    break;
-                }
-                let l2: [f32; 3] = std::array::from_fn(|a| lo[a].min(q[a]));
-                let h2: [f32; 3] = std::array::from_fn(|a| hi[a].max(q[a]));
-                if (0..3).any(|a| h2[a] - l2[a] > ext) {
+                // One branch a query: plain compares (no NaN rules: coordinates are finite) and
+                // the stop conditions or-ed without short circuits.
+                let l2: [f32; 3] = std::array::from_fn(|a| if q[a] < lo[a] { q[a] } else { lo[a] });
+                let h2: [f32; 3] = std::array::from_fn(|a| if q[a] > hi[a] { q[a] } else { hi[a] });
+                let wide = (h2[0] - l2[0] > ext) | (h2[1] - l2[1] > ext) | (h2[2] - l2[2] > ext);
+                if wide | beyond.holds(q) {
                     break;
                 }
                 (lo, hi) = (l2, h2);
@@ -584,17 +585,23 @@ unsafe fn compact_avx512(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx,
     }
 }
 
-/// One pass over a neighbourhood list (a whole number of blocks of eight): each entry's squared
+/// One pass over a neighbourhood list (a whole number of blocks of sixteen): each entry's squared
 /// distance to the box lo..=hi into `box_d2`, and the least squared distance to the point c
-/// (returned). Eight lanes a step (compiled within [`Batches::run`] for the CPU's vectors).
+/// (returned). L lanes a step (compiled within [`Batches::run`] for the CPU's vectors).
 #[inline(always)]
-fn list_pass_kernel(c: [f32; 3], lo: [f32; 3], hi: [f32; 3], (xs, ys, zs): Queries, box_d2: &mut [f32]) -> f32 {
-    let mut m = [f32::INFINITY; 8];
+fn list_pass_kernel<const L: usize>(
+    c: [f32; 3],
+    lo: [f32; 3],
+    hi: [f32; 3],
+    (xs, ys, zs): Queries,
+    box_d2: &mut [f32],
+) -> f32 {
+    let mut m = [f32::INFINITY; L];
     for (((x, y), z), out) in
-        xs.chunks_exact(8).zip(ys.chunks_exact(8)).zip(zs.chunks_exact(8)).zip(box_d2.chunks_exact_mut(8))
+        xs.chunks_exact(L).zip(ys.chunks_exact(L)).zip(zs.chunks_exact(L)).zip(box_d2.chunks_exact_mut(L))
     {
-        let mut b = [0f32; 8];
-        for l in 0..8 {
+        let mut b = [0f32; L];
+        for l in 0..L {
             let p = [x[l], y[l], z[l]];
             let d = dist2(c, p);
             m[l] = if d < m[l] { d } else { m[l] };
