@@ -48,7 +48,7 @@ pub struct BroadcastStats {
 
 /// Cells of the two grids over the voxel points, metres (any size is exact; these suit a few
 /// thousand voxel points over a 60 m crop).
-const FINE_CELL: f32 = 1.0;
+const FINE_CELL: f32 = 1.5;
 const COARSE_CELL: f32 = 6.0;
 /// Longest side of a batch of consecutive queries, metres, and most queries a batch.
 const BATCH_EXTENT: f32 = 1.0;

@@ -8,7 +8,8 @@
 //! column scans only the z-cells the bound still reaches. [`radius_knn`] with a small radius skips
 //! the bounded search: it filters every point of the ball's columns (sixteen a step with AVX-512)
 //! and sorts what lies within R, which costs less than keeping K sorted at every point seen
-//! (3.6 -> 2.2 ms for the benchmark's 4096 queries). Results are exact: equal to brute force
+//! (3.6 -> 2.2 ms for the benchmark's 4096 queries); the sort first trims the ball to the points
+//! within a radius that likely holds 1.5 K and ranks those by counting (1.9 -> 1.6 ms). Results are exact: equal to brute force
 //! with squared distances computed by [`dist2`], ties broken to the lower point index. For the
 //! 0.5 m dense neighbourhoods it beats a KD-tree (`kiddo`) on build and query alike (see
 //! `benches/kernels.rs` and the crate README), so it is the only neighbour search of the crate.
@@ -474,6 +475,8 @@ struct BallScratch {
     d: Vec<f32>,
     id: Vec<u32>,
     keys: Vec<u64>,
+    trimmed: Vec<u64>,
+    ranked: Vec<u64>,
 }
 
 type Run<'a> = (&'a [f32], &'a [f32], &'a [f32], &'a [u32]);
@@ -768,6 +771,71 @@ fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Row
     knn_rows::<true>(g, q, k, r2, out)
 }
 
+/// The K (`top.len()`) smallest of the ball's keys (`s.keys`, all within squared distance `r2`),
+/// sorted, into `top`; returns how many (fewer where the ball holds fewer).
+///
+/// A ball holds about 40 points for K = 16. The points of a LiDAR scan lie on surfaces, so about
+/// 1.5 K of n lie within r2 * 1.5 K / n; where at least K do, the K nearest are among them, and only
+/// those are ranked. Ranking counts, for each key, the keys below it (keys are distinct: they hold
+/// the point index), eight keys a vector step and without data-dependent branches; a trimmed set
+/// that is still large, or one short of K (then the whole ball), takes select + sort instead.
+#[inline(always)]
+fn nearest_keys(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+    let (n, k) = (s.keys.len(), top.len());
+    if n > k {
+        let cut = pack(r2 * (1.5 * k as f32 / n as f32), u32::MAX);
+        s.trimmed.clear();
+        s.trimmed.resize(n, 0);
+        let mut m = 0;
+        for &key in &s.keys {
+            s.trimmed[m] = key;
+            m += (key <= cut) as usize;
+        }
+        s.trimmed.truncate(m);
+        if m >= k {
+            std::mem::swap(&mut s.keys, &mut s.trimmed);
+        }
+    }
+    let keys = &mut s.keys;
+    if keys.len() <= RANK_MAX {
+        s.ranked.clear();
+        s.ranked.resize(k + 1, 0);
+        rank_into(keys, &mut s.ranked);
+        let found = keys.len().min(k);
+        top[..found].copy_from_slice(&s.ranked[..found]);
+        return found;
+    }
+    keys.select_nth_unstable(k - 1);
+    keys.truncate(k);
+    keys.sort_unstable();
+    top.copy_from_slice(keys);
+    k
+}
+
+/// Most keys [`rank_into`] takes: its work grows as the square of their number.
+const RANK_MAX: usize = 40;
+
+/// Each key written to `ranked[its rank]` (the count of smaller keys), ranks past the end all to
+/// the last slot: the keys sorted, the first `ranked.len() - 1` of them kept. Keys must be distinct.
+#[inline(always)]
+fn rank_into(keys: &[u64], ranked: &mut [u64]) {
+    let (n, sink) = (keys.len(), ranked.len() - 1);
+    for i0 in (0..n).step_by(8) {
+        let m = (n - i0).min(8);
+        let mut ki = [u64::MAX; 8];
+        ki[..m].copy_from_slice(&keys[i0..i0 + m]);
+        let mut rank = [0u64; 8];
+        for &kj in keys {
+            for l in 0..8 {
+                rank[l] += (kj < ki[l]) as u64;
+            }
+        }
+        for l in 0..m {
+            ranked[(rank[l] as usize).min(sink)] = ki[l];
+        }
+    }
+}
+
 type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
 
 /// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
@@ -778,14 +846,7 @@ fn knn_rows<const WIDE: bool>(grid: &NeighborGrid, queries: &[[f32; 3]], k: usiz
     let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
         let mut found = if grid.ball_keys::<WIDE>(*q, r2, &mut scratch) {
-            let keys = &mut scratch.keys;
-            if keys.len() > k {
-                keys.select_nth_unstable(k - 1);
-                keys.truncate(k);
-            }
-            keys.sort_unstable();
-            top[..keys.len()].copy_from_slice(keys);
-            keys.len()
+            nearest_keys(&mut scratch, r2, &mut top)
         } else {
             grid.knn_into(*q, r2, &mut top)
         };
@@ -853,6 +914,35 @@ mod tests {
                     assert_eq!((i, d), (ei, ed), "query {qi} slot {s} cell {cell}");
                 }
             }
+        }
+    }
+
+    /// The ball's K smallest keys, sorted, by every path of `nearest_keys`: fewer than K, a trim
+    /// that keeps K or more (ranked), a trim that keeps too few (the whole ball ranked), and a
+    /// ball too large to rank (select + sort); equal distances order by index.
+    #[test]
+    fn the_k_nearest_of_a_ball_are_its_k_smallest_keys_by_every_path() {
+        let r2 = 0.25f32;
+        let mut state = 77u64;
+        let mut u = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        // (points, lowest squared distance as a fraction of r2)
+        for (n, low) in [(10, 0.0), (60, 0.0), (30, 0.9), (100, 0.9), (300, 0.0)] {
+            let mut keys: Vec<u64> =
+                (0..n as u32).map(|i| pack(r2 * (low + (1.0 - low) * u()), i * 7 % 1009)).collect();
+            // Exact ties: the same distance at other indices.
+            let (d0, _) = unpack(keys[3]);
+            keys.extend([pack(d0, 2000), pack(d0, 1500)]);
+            let mut want = keys.clone();
+            want.sort_unstable();
+            want.truncate(16);
+            let mut s = BallScratch { keys, ..Default::default() };
+            let mut top = vec![0u64; 16];
+            let found = nearest_keys(&mut s, r2, &mut top);
+            assert_eq!(found, want.len(), "n {n}");
+            assert_eq!(&top[..found], &want[..], "n {n}");
         }
     }
 
