@@ -54,6 +54,9 @@ struct Scratch {
     packed_buf: Vec<u64>,
     wide: Vec<u128>,
     wide_buf: Vec<u128>,
+    coarse_sum: Vec<[f64; 5]>,
+    coarse_cell: Vec<[i32; 3]>,
+    fine_to_coarse: Vec<u32>,
 }
 
 /// Grows `v` to at least `n` elements without touching the ones it has: for buffers whose every
@@ -385,14 +388,21 @@ impl VoxelGrid {
         }
         // Fine voxels in coarse-key order: as they are where this grid is grouped for `size`.
         let order = if self.group_shift == shift { None } else { Some(self.coarse_order(shift)?) };
-        let at = |i: usize| order.as_ref().map_or(i, |o| o[i] as usize);
+        SCRATCH.with(|s| Some(self.coarsen_with(size, shift, order.as_deref(), &mut s.borrow_mut())))
+    }
+
+    /// [`VoxelGrid::coarsen`]'s merge pass, in the thread's scratch buffers (every slot is
+    /// written before it is read, so they are neither zeroed nor freed between scans).
+    fn coarsen_with(&self, size: f32, shift: u32, order: Option<&[u32]>, s: &mut Scratch) -> VoxelGrid {
+        let at = |i: usize| order.map_or(i, |o| o[i] as usize);
         let fine = self.len();
         let with_intensity = !self.intensity.is_empty();
         // Running sums restarted at each new coarse cell and stored at every fine voxel (the coarse
         // voxel's last store is its sum), without data-dependent branches.
-        let mut sums = vec![[0f64; 5]; fine];
-        let mut cells = vec![[0i32; 3]; fine];
-        let mut fine_to_coarse = vec![0u32; fine];
+        grow(&mut s.coarse_sum, fine);
+        grow(&mut s.coarse_cell, fine);
+        grow(&mut s.fine_to_coarse, fine);
+        let (sums, cells, fine_to_coarse) = (&mut s.coarse_sum, &mut s.coarse_cell, &mut s.fine_to_coarse);
         let (mut coarse, mut last, mut acc) = (0usize, [i32::MIN; 3], [0f64; 5]);
         for i in 0..fine {
             let v = at(i);
@@ -416,9 +426,8 @@ impl VoxelGrid {
             cells[coarse - 1] = cell;
             fine_to_coarse[v] = coarse as u32 - 1;
         }
-        sums.truncate(coarse);
-        cells.truncate(coarse);
-        let grid = VoxelGrid {
+        let (sums, cells) = (&sums[..coarse], &cells[..coarse]);
+        VoxelGrid {
             size,
             centroids: sums
                 .iter()
@@ -427,10 +436,9 @@ impl VoxelGrid {
             intensity: if with_intensity { sums.iter().map(|m| (m[3] / m[4]) as f32).collect() } else { Vec::new() },
             counts: sums.iter().map(|m| m[4] as u32).collect(),
             point_voxel: self.point_voxel.iter().map(|&v| fine_to_coarse[v as usize]).collect(),
-            cells,
+            cells: cells.to_vec(),
             group_shift: 0,
-        };
-        Some(grid)
+        }
     }
 
     /// This grid's voxels ordered by their cells shifted right by `shift` (x-major), stably;
