@@ -7,6 +7,10 @@ mod cmd;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in mimalloc.h's option enum (v2 and v3 alike; the Rust bindings name
+/// no constant for it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
@@ -59,6 +63,13 @@ fn main() -> std::process::ExitCode {
         // which that pool would serialise. Its matrix products stay multi-threaded.
         // SAFETY: the first statement of main, before any other thread exists.
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // Keep freed memory instead of returning it to the OS 10 ms later: each scan's buffers
+        // are the next scan's, and memory handed back comes back as page faults that zero 2 MiB
+        // huge pages (0.1-0.2 ms of the 9 ms preprocessing benchmark). MIMALLOC_PURGE_DELAY overrides.
+        // SAFETY: setting an option is a plain store inside mimalloc, valid at any time.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
