@@ -9,6 +9,9 @@
 //! from predicted voxel points afterwards. [`config::Config`] holds every setting; [`bench`] times
 //! the steps against the Python yardstick. No deep-learning dependency.
 
+#[macro_use]
+mod simd;
+
 pub mod accumulate;
 pub mod bench;
 pub mod broadcast;

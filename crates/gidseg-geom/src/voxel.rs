@@ -199,6 +199,21 @@ fn cell_bounds(xyz: &[[f32; 3]], inv: f32, shift: u32) -> Result<CellBounds> {
     Ok(b)
 }
 
+widest! {
+    /// [`VoxelGrid::build`] compiled for the CPU's widest vectors (the key pass and the sums
+    /// vectorise).
+    fn build_widest(
+        xyz: &[[f32; 3]],
+        intensity: Option<&[f32]>,
+        size: f32,
+        inv: f32,
+        b: &CellBounds,
+        s: &mut Scratch,
+    ) -> VoxelGrid {
+        VoxelGrid::build(xyz, intensity, size, inv, b, s)
+    }
+}
+
 /// The power-of-two factor (as a shift) by which `coarse` is a multiple of `fine`, where binning
 /// at `coarse` is exactly binning at `fine` and shifting the cells: `1 / coarse` times the factor
 /// must be `1 / fine` in f32 (as for 0.1 and 0.2 m).
@@ -242,9 +257,10 @@ impl VoxelGrid {
         }
         let inv = 1.0 / size;
         let b = cell_bounds(xyz, inv, shift)?;
-        SCRATCH.with(|s| Ok(Self::build(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
+        SCRATCH.with(|s| Ok(build_widest(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
     }
 
+    #[inline(always)]
     fn build(
         xyz: &[[f32; 3]],
         intensity: Option<&[f32]>,
@@ -576,6 +592,10 @@ mod tests {
         xyz.extend([[0.0, 0.0, 0.0], [-0.1, 0.2, -0.2], [0.1, -0.1, 0.3], [-0.2, -0.2, -0.2]]);
         let intensity: Vec<f32> = (0..xyz.len()).map(|i| (i % 13) as f32 / 13.0).collect();
         let fine = VoxelGrid::new(&xyz, Some(&intensity), 0.1).unwrap();
+        // The baseline build equals the one dispatched for the CPU's vectors.
+        let b = cell_bounds(&xyz, 1.0 / 0.1, 0).unwrap();
+        let portable = VoxelGrid::build(&xyz, Some(&intensity), 0.1, 1.0 / 0.1, &b, &mut Scratch::default());
+        assert_eq!(portable, fine);
         let direct = VoxelGrid::new(&xyz, Some(&intensity), 0.2).unwrap();
         let coarse = fine.coarsen(0.2).expect("0.2 m is twice 0.1 m");
         assert_eq!(

@@ -1,0 +1,39 @@
+//! `widest!`: a function compiled three times (AVX-512F, AVX2, baseline) and picked at run time.
+//!
+//! The release build targets baseline x86-64 (SSE2), so a plain loop vectorises four lanes wide at
+//! most; the same loop compiled with `#[target_feature]` takes the CPU's vectors. The macro wraps
+//! a body (an `#[inline(always)]` inner function) in one copy per feature set and a dispatch on
+//! `is_x86_feature_detected!`. Results are identical across copies: without fast-math the compiler
+//! neither reorders nor fuses floating-point operations.
+
+/// `widest! { $(#[attr])* vis fn name(arg: Type, ...) -> Ret { body } }` defines `name` as above.
+/// The body cannot use the surrounding item's generics or `Self` (it is a nested function).
+macro_rules! widest {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[inline(always)]
+            fn body($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                fn avx512($($arg: $ty),*) -> $ret {
+                    body($($arg),*)
+                }
+                #[target_feature(enable = "avx2")]
+                fn avx2($($arg: $ty),*) -> $ret {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has AVX-512F (checked just above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU has AVX2 (checked just above).
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
