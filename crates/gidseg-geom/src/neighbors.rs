@@ -780,7 +780,7 @@ fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Row
 /// the point index), eight keys a vector step and without data-dependent branches; a trimmed set
 /// that is still large, or one short of K (then the whole ball), takes select + sort instead.
 #[inline(always)]
-fn nearest_keys(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+fn nearest_keys<const WIDE: bool>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
     let (n, k) = (s.keys.len(), top.len());
     if n > k {
         let cut = pack(r2 * (1.5 * k as f32 / n as f32), u32::MAX);
@@ -800,6 +800,14 @@ fn nearest_keys(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
     if keys.len() <= RANK_MAX {
         s.ranked.clear();
         s.ranked.resize(k + 1, 0);
+        #[cfg(target_arch = "x86_64")]
+        if WIDE {
+            // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
+            unsafe { rank_into_avx512(keys, &mut s.ranked) };
+        } else {
+            rank_into(keys, &mut s.ranked);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
         rank_into(keys, &mut s.ranked);
         let found = keys.len().min(k);
         top[..found].copy_from_slice(&s.ranked[..found]);
@@ -836,6 +844,37 @@ fn rank_into(keys: &[u64], ranked: &mut [u64]) {
     }
 }
 
+/// [`rank_into`] with each key's count kept in a vector lane: eight keys a step against every key
+/// broadcast in turn (the portable loop, compiled for AVX-512, vectorises across the other keys
+/// instead and pays a horizontal sum for every key).
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn rank_into_avx512(keys: &[u64], ranked: &mut [u64]) {
+    use std::arch::x86_64::*;
+    let (n, sink) = (keys.len(), ranked.len() - 1);
+    let one = _mm512_set1_epi64(1);
+    for i0 in (0..n).step_by(8) {
+        let m = (n - i0).min(8);
+        let lanes: __mmask8 = if m == 8 { u8::MAX } else { (1u8 << m) - 1 };
+        // SAFETY: the masked load reads lanes i0..i0 + m only, all below n.
+        let ki = unsafe { _mm512_mask_loadu_epi64(_mm512_set1_epi64(-1), lanes, keys.as_ptr().add(i0) as *const i64) };
+        let mut rank = _mm512_setzero_si512();
+        for &kj in keys {
+            let below = _mm512_cmplt_epu64_mask(_mm512_set1_epi64(kj as i64), ki);
+            rank = _mm512_mask_add_epi64(rank, below, rank, one);
+        }
+        let mut r = [0u64; 8];
+        // SAFETY: r holds eight u64.
+        unsafe { _mm512_storeu_si512(r.as_mut_ptr() as *mut __m512i, rank) };
+        for l in 0..m {
+            ranked[(r[l] as usize).min(sink)] = keys[i0 + l];
+        }
+    }
+}
+
 type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
 
 /// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
@@ -846,7 +885,7 @@ fn knn_rows<const WIDE: bool>(grid: &NeighborGrid, queries: &[[f32; 3]], k: usiz
     let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
         let mut found = if grid.ball_keys::<WIDE>(*q, r2, &mut scratch) {
-            nearest_keys(&mut scratch, r2, &mut top)
+            nearest_keys::<WIDE>(&mut scratch, r2, &mut top)
         } else {
             grid.knn_into(*q, r2, &mut top)
         };
@@ -938,12 +977,25 @@ mod tests {
             let mut want = keys.clone();
             want.sort_unstable();
             want.truncate(16);
-            let mut s = BallScratch { keys, ..Default::default() };
+            let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
             let mut top = vec![0u64; 16];
-            let found = nearest_keys(&mut s, r2, &mut top);
+            let found = nearest_keys::<false>(&mut s, r2, &mut top);
             assert_eq!(found, want.len(), "n {n}");
             assert_eq!(&top[..found], &want[..], "n {n}");
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                let mut s = BallScratch { keys, ..Default::default() };
+                // SAFETY: the CPU has AVX-512F (checked just above).
+                let found = unsafe { nearest_keys_avx512(&mut s, r2, &mut top) };
+                assert_eq!(&top[..found], &want[..], "n {n}, AVX-512");
+            }
         }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn nearest_keys_avx512(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+        nearest_keys::<true>(s, r2, top)
     }
 
     /// The k nearest at any distance equal brute force (ties to the lower index) whatever the
