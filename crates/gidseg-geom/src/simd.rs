@@ -6,9 +6,17 @@
 //! `is_x86_feature_detected!`. Results are identical across copies: without fast-math the compiler
 //! neither reorders nor fuses floating-point operations.
 
-/// `widest! { $(#[attr])* vis fn name(arg: Type, ...) -> Ret { body } }` defines `name` as above.
-/// The body cannot use the surrounding item's generics or `Self` (it is a nested function).
+/// `widest! { $(#[attr])* vis fn name(arg: Type, ...) -> Ret { body } }` defines `name` as above;
+/// `fn name / portable(...)` also defines `portable`, the baseline copy alone, for tests to
+/// compare against. The body cannot use the surrounding item's generics or `Self` (it is a
+/// nested function).
 macro_rules! widest {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident : $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        widest! { $(#[$meta])* $vis fn $name($($arg: $ty),*) -> $ret { $portable($($arg),*) } }
+        /// The baseline copy of the function above (tests compare the two).
+        #[inline(always)]
+        fn $portable($($arg: $ty),*) -> $ret $body
+    };
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident : $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
         $(#[$meta])*
         $vis fn $name($($arg: $ty),*) -> $ret {

@@ -200,9 +200,9 @@ fn cell_bounds(xyz: &[[f32; 3]], inv: f32, shift: u32) -> Result<CellBounds> {
 }
 
 widest! {
-    /// [`VoxelGrid::build`] compiled for the CPU's widest vectors (the key pass and the sums
-    /// vectorise).
-    fn build_widest(
+    /// Bins the points into voxels (see the module docs): keys, runs, the radix sort and the
+    /// merge, compiled for the CPU's widest vectors (the key pass and the sums vectorise).
+    fn bin_points / bin_points_portable(
         xyz: &[[f32; 3]],
         intensity: Option<&[f32]>,
         size: f32,
@@ -210,65 +210,6 @@ widest! {
         b: &CellBounds,
         s: &mut Scratch,
     ) -> VoxelGrid {
-        VoxelGrid::build(xyz, intensity, size, inv, b, s)
-    }
-}
-
-/// The power-of-two factor (as a shift) by which `coarse` is a multiple of `fine`, where binning
-/// at `coarse` is exactly binning at `fine` and shifting the cells: `1 / coarse` times the factor
-/// must be `1 / fine` in f32 (as for 0.1 and 0.2 m).
-fn exact_shift(fine: f32, coarse: f32) -> Option<u32> {
-    let factor = (coarse / fine).round();
-    ((2.0..1024.0).contains(&factor) && (factor as u32).is_power_of_two() && (1.0 / coarse) * factor == 1.0 / fine)
-        .then(|| (factor as u32).trailing_zeros())
-}
-
-impl VoxelGrid {
-    /// Bins `xyz` into voxels of edge `size`, averaging `intensity` too where given. Every
-    /// coordinate must be finite (drop the others first).
-    pub fn new(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32) -> Result<VoxelGrid> {
-        Self::with_shift(xyz, intensity, size, 0)
-    }
-
-    /// [`VoxelGrid::new`] with the voxels ordered for a later [`VoxelGrid::coarsen`] to
-    /// `group_size`: by the `group_size` cell first, then by the cell within it, so that each
-    /// coarse voxel is a contiguous range of these. The same voxels as `new` gives, numbered
-    /// otherwise; plain key order (`group_shift` 0) where `group_size` is not an exact power-of-two
-    /// multiple of `size` or the grouped key would not fit 64 bits.
-    pub fn new_grouped(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, group_size: f32) -> Result<VoxelGrid> {
-        Self::with_shift(xyz, intensity, size, exact_shift(size, group_size).unwrap_or(0))
-    }
-
-    fn with_shift(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, shift: u32) -> Result<VoxelGrid> {
-        if !(size > 0.0 && size.is_finite()) {
-            return Err(Error::input("", format!("voxel size must be positive, got {size}")));
-        }
-        let n = xyz.len();
-        if n >= u32::MAX as usize {
-            return Err(Error::input("", format!("{n} points are more than a voxel grid indexes")));
-        }
-        if let Some(i) = intensity
-            && i.len() != n
-        {
-            return Err(Error::input("", format!("{} intensities for {n} points", i.len())));
-        }
-        if n == 0 {
-            return Ok(VoxelGrid { size, group_shift: shift, ..Default::default() });
-        }
-        let inv = 1.0 / size;
-        let b = cell_bounds(xyz, inv, shift)?;
-        SCRATCH.with(|s| Ok(build_widest(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
-    }
-
-    #[inline(always)]
-    fn build(
-        xyz: &[[f32; 3]],
-        intensity: Option<&[f32]>,
-        size: f32,
-        inv: f32,
-        b: &CellBounds,
-        s: &mut Scratch,
-    ) -> Self {
         let n = xyz.len();
         let key_bits = b.key_bits();
         // Keys first, in a loop of its own that the compiler vectorises.
@@ -363,6 +304,53 @@ impl VoxelGrid {
         let cells = s.voxel_key[..voxels].iter().map(|&k| b.cell(k)).collect();
         let point_voxel = s.point_run[..n].iter().map(|&r| s.run_voxel[r as usize]).collect();
         VoxelGrid { size, centroids, intensity, counts, point_voxel, cells, group_shift: b.shift }
+    }
+}
+
+/// The power-of-two factor (as a shift) by which `coarse` is a multiple of `fine`, where binning
+/// at `coarse` is exactly binning at `fine` and shifting the cells: `1 / coarse` times the factor
+/// must be `1 / fine` in f32 (as for 0.1 and 0.2 m).
+fn exact_shift(fine: f32, coarse: f32) -> Option<u32> {
+    let factor = (coarse / fine).round();
+    ((2.0..1024.0).contains(&factor) && (factor as u32).is_power_of_two() && (1.0 / coarse) * factor == 1.0 / fine)
+        .then(|| (factor as u32).trailing_zeros())
+}
+
+impl VoxelGrid {
+    /// Bins `xyz` into voxels of edge `size`, averaging `intensity` too where given. Every
+    /// coordinate must be finite (drop the others first).
+    pub fn new(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32) -> Result<VoxelGrid> {
+        Self::with_shift(xyz, intensity, size, 0)
+    }
+
+    /// [`VoxelGrid::new`] with the voxels ordered for a later [`VoxelGrid::coarsen`] to
+    /// `group_size`: by the `group_size` cell first, then by the cell within it, so that each
+    /// coarse voxel is a contiguous range of these. The same voxels as `new` gives, numbered
+    /// otherwise; plain key order (`group_shift` 0) where `group_size` is not an exact power-of-two
+    /// multiple of `size` or the grouped key would not fit 64 bits.
+    pub fn new_grouped(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, group_size: f32) -> Result<VoxelGrid> {
+        Self::with_shift(xyz, intensity, size, exact_shift(size, group_size).unwrap_or(0))
+    }
+
+    fn with_shift(xyz: &[[f32; 3]], intensity: Option<&[f32]>, size: f32, shift: u32) -> Result<VoxelGrid> {
+        if !(size > 0.0 && size.is_finite()) {
+            return Err(Error::input("", format!("voxel size must be positive, got {size}")));
+        }
+        let n = xyz.len();
+        if n >= u32::MAX as usize {
+            return Err(Error::input("", format!("{n} points are more than a voxel grid indexes")));
+        }
+        if let Some(i) = intensity
+            && i.len() != n
+        {
+            return Err(Error::input("", format!("{} intensities for {n} points", i.len())));
+        }
+        if n == 0 {
+            return Ok(VoxelGrid { size, group_shift: shift, ..Default::default() });
+        }
+        let inv = 1.0 / size;
+        let b = cell_bounds(xyz, inv, shift)?;
+        SCRATCH.with(|s| Ok(bin_points(xyz, intensity, size, inv, &b, &mut s.borrow_mut())))
     }
 
     /// The dense and the global grid of the same points: the dense one [`VoxelGrid::new_grouped`] for
@@ -594,7 +582,7 @@ mod tests {
         let fine = VoxelGrid::new(&xyz, Some(&intensity), 0.1).unwrap();
         // The baseline build equals the one dispatched for the CPU's vectors.
         let b = cell_bounds(&xyz, 1.0 / 0.1, 0).unwrap();
-        let portable = VoxelGrid::build(&xyz, Some(&intensity), 0.1, 1.0 / 0.1, &b, &mut Scratch::default());
+        let portable = bin_points_portable(&xyz, Some(&intensity), 0.1, 1.0 / 0.1, &b, &mut Scratch::default());
         assert_eq!(portable, fine);
         let direct = VoxelGrid::new(&xyz, Some(&intensity), 0.2).unwrap();
         let coarse = fine.coarsen(0.2).expect("0.2 m is twice 0.1 m");
