@@ -13,6 +13,7 @@
 //! default gammas only the 0.05 m kernel past 0.467 m) flush to 0 instead of becoming subnormal.
 
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// The default radii of influence of the four kernels, metres.
 pub const DEFAULT_RADII: [f32; 4] = [0.05, 0.1, 0.2, 0.4];
@@ -52,16 +53,22 @@ impl PointIdentity {
         }
         assert_eq!(d2.len() % k, 0, "d2 holds whole rows of k");
         let n = d2.len() / k;
-        let mut out = vec![0f32; n * j * k];
+        // Written in place, not zeroed first (1 MB for the benchmark's 4096 rows).
+        let mut out: Vec<f32> = Vec::with_capacity(n * j * k);
         const ROWS: usize = 512;
-        out.par_chunks_mut(ROWS * j * k).zip(d2.par_chunks(ROWS * k)).for_each(|(o, d)| rows(&self.gammas, k, d, o));
+        out.spare_capacity_mut()[..n * j * k]
+            .par_chunks_mut(ROWS * j * k)
+            .zip(d2.par_chunks(ROWS * k))
+            .for_each(|(o, d)| rows(&self.gammas, k, d, o));
+        // SAFETY: rows wrote every one of the n * j * k slots (whole rows of j * k each).
+        unsafe { out.set_len(n * j * k) };
         out
     }
 }
 
 /// Features of whole rows of `d2` into `out`; compiled for AVX2 where the CPU has it (eight
 /// exponentials a step) and for the baseline otherwise, with the same results.
-fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [f32]) {
+fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -75,16 +82,16 @@ fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn rows_avx2(gammas: &[f32], k: usize, d2: &[f32], out: &mut [f32]) {
+fn rows_avx2(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     rows_kernel(gammas, k, d2, out)
 }
 
 #[inline(always)]
-fn rows_kernel(gammas: &[f32], k: usize, d2: &[f32], out: &mut [f32]) {
+fn rows_kernel(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     for (orow, drow) in out.chunks_exact_mut(gammas.len() * k).zip(d2.chunks_exact(k)) {
         for (g, oj) in gammas.iter().zip(orow.chunks_exact_mut(k)) {
             for (v, &x) in oj.iter_mut().zip(drow) {
-                *v = exp_f32(-g * x);
+                v.write(exp_f32(-g * x));
             }
         }
     }
