@@ -97,14 +97,28 @@ impl NeighborGrid {
             crate::voxel::bounds(points).ok_or_else(|| crate::voxel::first_bad(points))?
         };
         let mut lo = lo;
+        // The largest |z| of any point, from the bounds before the z window narrows them.
+        let z_abs = lo[2].abs().max(hi[2].abs());
         // The z window: the bulk of the points (mean +- 4 sd); points outside it are clamped into the
         // end cells, which keeps every search exact (a z-range below the window starts at cell 0).
         if !points.is_empty() {
-            let (mut s1, mut s2) = (0f64, 0f64);
-            for p in points {
-                s1 += p[2] as f64;
-                s2 += (p[2] as f64) * (p[2] as f64);
+            // Eight running sums, so that the adds do not wait on each other.
+            let (mut a1, mut a2) = ([0f64; 8], [0f64; 8]);
+            let chunks = points.chunks_exact(8);
+            let rest = chunks.remainder();
+            for c in chunks {
+                for l in 0..8 {
+                    let z = c[l][2] as f64;
+                    a1[l] += z;
+                    a2[l] += z * z;
+                }
             }
+            for (l, p) in rest.iter().enumerate() {
+                let z = p[2] as f64;
+                a1[l] += z;
+                a2[l] += z * z;
+            }
+            let (s1, s2) = (a1.iter().sum::<f64>(), a2.iter().sum::<f64>());
             let m = s1 / points.len() as f64;
             let sd = (s2 / points.len() as f64 - m * m).max(0.0).sqrt();
             lo[2] = lo[2].max((m - 4.0 * sd) as f32);
@@ -118,11 +132,7 @@ impl NeighborGrid {
         }
         let cell = c as f32;
         let n: [usize; 3] = std::array::from_fn(|a| (span[a] / c) as usize + 1);
-        let scale = lo
-            .iter()
-            .chain(&hi)
-            .chain(&[points.iter().fold(0f32, |m, p| m.max(p[2].abs()))])
-            .fold(cell, |m, v| m.max(v.abs()));
+        let scale = lo.iter().chain(&hi).chain(&[z_abs]).fold(cell, |m, v| m.max(v.abs()));
         let cells = n[0] * n[1] * n[2];
         let mut g = NeighborGrid {
             origin: lo,
@@ -131,10 +141,10 @@ impl NeighborGrid {
             n,
             eps: scale * 4e-6,
             start: vec![0; cells + 1],
-            x: vec![0.0; points.len()],
-            y: vec![0.0; points.len()],
-            z: vec![0.0; points.len()],
-            id: vec![0; points.len()],
+            x: Vec::with_capacity(points.len()),
+            y: Vec::with_capacity(points.len()),
+            z: Vec::with_capacity(points.len()),
+            id: Vec::with_capacity(points.len()),
         };
         let of: Vec<u32> = points
             .iter()
@@ -149,10 +159,24 @@ impl NeighborGrid {
             *s = acc;
         }
         let mut fill = g.start.clone();
+        // Every slot is written exactly once (the cells' ranges tile 0..n), so the point arrays
+        // are filled in place, not zeroed first.
+        let (x, y, z, id) =
+            (g.x.spare_capacity_mut(), g.y.spare_capacity_mut(), g.z.spare_capacity_mut(), g.id.spare_capacity_mut());
         for (i, (&c, p)) in of.iter().zip(points).enumerate() {
             let slot = fill[c as usize] as usize;
             fill[c as usize] += 1;
-            (g.x[slot], g.y[slot], g.z[slot], g.id[slot]) = (p[0], p[1], p[2], i as u32);
+            x[slot].write(p[0]);
+            y[slot].write(p[1]);
+            z[slot].write(p[2]);
+            id[slot].write(i as u32);
+        }
+        // SAFETY: the counting sort above wrote all points.len() slots of each array.
+        unsafe {
+            g.x.set_len(points.len());
+            g.y.set_len(points.len());
+            g.z.set_len(points.len());
+            g.id.set_len(points.len());
         }
         Ok(g)
     }
