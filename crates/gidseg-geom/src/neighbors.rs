@@ -146,9 +146,22 @@ impl NeighborGrid {
             z: Vec::with_capacity(points.len()),
             id: Vec::with_capacity(points.len()),
         };
+        // Each point's cell, as `coord` computes it but clamped in floats and without a branch, so
+        // that the loop vectorises.
+        let top: [f32; 3] = std::array::from_fn(|a| (n[a] - 1) as f32);
+        let (origin, inv) = (g.origin, g.inv_cell);
         let of: Vec<u32> = points
             .iter()
-            .map(|p| ((g.coord(p[0], 0) * n[1] + g.coord(p[1], 1)) * n[2] + g.coord(p[2], 2)) as u32)
+            .map(|p| {
+                let c: [u32; 3] = std::array::from_fn(|a| {
+                    let c = (p[a] - origin[a]) * inv;
+                    let c = if c > 0.0 { c } else { 0.0 };
+                    let c = if c < top[a] { c } else { top[a] };
+                    // SAFETY: c is finite (the bounds checked every coordinate) and within 0..2^24.
+                    unsafe { c.to_int_unchecked::<i32>() as u32 }
+                });
+                (c[0] * n[1] as u32 + c[1]) * n[2] as u32 + c[2]
+            })
             .collect();
         for &c in &of {
             g.start[c as usize + 1] += 1;
