@@ -148,6 +148,7 @@ impl CellBounds {
     }
 
     /// The absolute cell of a key.
+    #[inline(always)]
     fn cell(&self, key: u64) -> [i32; 3] {
         let (s, m) = (self.shift, (1u64 << self.shift) - 1);
         let mask = |bits: u32| (1u64 << bits) - 1;
