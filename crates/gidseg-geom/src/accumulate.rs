@@ -25,16 +25,25 @@ pub struct Cropped {
 /// Keeps the points with `x^2 + y^2 < radius^2` (around the sensor at the origin) and finite z.
 pub fn crop_xy(xyz: &[[f32; 3]], intensity: &[f32], radius: f32) -> Cropped {
     let r2 = radius * radius;
-    let mut out = Cropped::default();
-    out.xyz.reserve(xyz.len());
-    out.intensity.reserve(xyz.len());
-    out.index.reserve(xyz.len());
-    for (i, (p, &v)) in xyz.iter().zip(intensity).enumerate() {
-        if p[0] * p[0] + p[1] * p[1] < r2 && p[2].is_finite() {
-            out.xyz.push(*p);
-            out.intensity.push(v);
-            out.index.push(i as u32);
-        }
+    let n = xyz.len().min(intensity.len());
+    let mut out =
+        Cropped { xyz: Vec::with_capacity(n), intensity: Vec::with_capacity(n), index: Vec::with_capacity(n) };
+    // Every point written to the next free slot, which is taken only where the point is kept: no
+    // branch on the data, and no capacity check a point (the spare capacity holds all n).
+    let (ox, oi, on) =
+        (out.xyz.spare_capacity_mut(), out.intensity.spare_capacity_mut(), out.index.spare_capacity_mut());
+    let mut m = 0;
+    for (i, (p, &v)) in xyz[..n].iter().zip(&intensity[..n]).enumerate() {
+        ox[m].write(*p);
+        oi[m].write(v);
+        on[m].write(i as u32);
+        m += (p[0] * p[0] + p[1] * p[1] < r2 && p[2].is_finite()) as usize;
+    }
+    // SAFETY: slots 0..m were written (m <= n = the capacity of each).
+    unsafe {
+        out.xyz.set_len(m);
+        out.intensity.set_len(m);
+        out.index.set_len(m);
     }
     out
 }
