@@ -9,10 +9,11 @@
 //! the bounded search: it filters every point of the ball's columns (sixteen a step with AVX-512)
 //! and sorts what lies within R, which costs less than keeping K sorted at every point seen
 //! (3.6 -> 2.2 ms for the benchmark's 4096 queries); the sort first trims the ball to the points
-//! within a radius that likely holds 1.5 K and ranks those by counting (1.9 -> 1.6 ms). Results are exact: equal to brute force
-//! with squared distances computed by [`dist2`], ties broken to the lower point index. For the
-//! 0.5 m dense neighbourhoods it beats a KD-tree (`kiddo`) on build and query alike (see
-//! `benches/kernels.rs` and the crate README), so it is the only neighbour search of the crate.
+//! within a radius that likely holds 1.5 K and ranks those by counting (1.9 -> 1.4 ms). Results
+//! are exact: equal to brute force with squared distances computed by [`dist2`], ties broken to
+//! the lower point index. For the 0.5 m dense neighbourhoods it beats a KD-tree (`kiddo`) on build
+//! and query alike (see `benches/kernels.rs` and the crate README), so it is the only neighbour
+//! search of the crate.
 
 use crate::error::{Error, Result};
 use rayon::prelude::*;
@@ -146,22 +147,10 @@ impl NeighborGrid {
             z: Vec::with_capacity(points.len()),
             id: Vec::with_capacity(points.len()),
         };
-        // Each point's cell, as `coord` computes it but clamped in floats and without a branch, so
-        // that the loop vectorises.
-        let top: [f32; 3] = std::array::from_fn(|a| (n[a] - 1) as f32);
-        let (origin, inv) = (g.origin, g.inv_cell);
+        // Each point's cell (coord has no branch, so this loop vectorises).
         let of: Vec<u32> = points
             .iter()
-            .map(|p| {
-                let c: [u32; 3] = std::array::from_fn(|a| {
-                    let c = (p[a] - origin[a]) * inv;
-                    let c = if c > 0.0 { c } else { 0.0 };
-                    let c = if c < top[a] { c } else { top[a] };
-                    // SAFETY: c is finite (the bounds checked every coordinate) and within 0..2^24.
-                    unsafe { c.to_int_unchecked::<i32>() as u32 }
-                });
-                (c[0] * n[1] as u32 + c[1]) * n[2] as u32 + c[2]
-            })
+            .map(|p| ((g.coord(p[0], 0) * n[1] + g.coord(p[1], 1)) * n[2] + g.coord(p[2], 2)) as u32)
             .collect();
         for &c in &of {
             g.start[c as usize + 1] += 1;
@@ -210,9 +199,7 @@ impl NeighborGrid {
     /// The cell coordinate of `v` along `axis`, clamped into the grid.
     #[inline(always)]
     fn coord(&self, v: f32, axis: usize) -> usize {
-        // Truncation is floor for the non-negative values that matter; negatives clamp to 0.
-        let c = (v - self.origin[axis]) * self.inv_cell;
-        if c <= 0.0 { 0 } else { (c as usize).min(self.n[axis] - 1) }
+        clamp_cell((v - self.origin[axis]) * self.inv_cell, (self.n[axis] - 1) as f32)
     }
 
     /// The x (axis 0) or y (axis 1) extent of cell row/column `i`.
@@ -504,6 +491,16 @@ impl NeighborGrid {
         self.search(&Point(q), &mut v);
         v.len
     }
+}
+
+/// `floor(c)` clamped into `0..=top` (a whole number below 2^24), for an offset `c` in cells:
+/// clamped in floats first, so that there is no branch and loops of it vectorise (NaN gives 0).
+#[inline(always)]
+fn clamp_cell(c: f32, top: f32) -> usize {
+    let c = if c > 0.0 { c } else { 0.0 };
+    let c = if c < top { c } else { top };
+    // SAFETY: c is finite and within 0..=top < 2^24, where truncation is floor.
+    unsafe { c.to_int_unchecked::<i32>() as usize }
 }
 
 /// Buffers of [`NeighborGrid::ball_keys`].
@@ -948,11 +945,7 @@ mod tests {
     use super::*;
 
     fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
-        let mut s = seed;
-        let mut r = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut r = crate::testing::uniform(seed);
         (0..n).map(|_| [r() * 4.0 - 2.0, r() * 4.0 - 2.0, r() * 1.0]).collect()
     }
 
@@ -999,11 +992,7 @@ mod tests {
     #[test]
     fn the_k_nearest_of_a_ball_are_its_k_smallest_keys_by_every_path() {
         let r2 = 0.25f32;
-        let mut state = 77u64;
-        let mut u = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut u = crate::testing::uniform(77);
         // (points, lowest squared distance as a fraction of r2)
         for (n, low) in [(10, 0.0), (60, 0.0), (30, 0.9), (100, 0.9), (300, 0.0)] {
             let mut keys: Vec<u64> =
