@@ -398,20 +398,19 @@ impl<'a> Batches<'a> {
         let u = d + h + slack;
         let grid = if u > 4.0 * FINE_CELL { &ix.coarse } else { &ix.fine };
         grid.within_box(lo, hi, u * u, &mut self.found);
-        // Candidates in increasing index order, as the kernel takes them.
-        self.found.sort_unstable_by_key(|&(i, _)| i);
-        // With the exact d(c) (c's nearest is among the candidates), keep those within the tighter reach.
+        // With the exact d(c) (c's nearest is among the candidates), keep those within the tighter
+        // reach, in increasing index order, as the kernel takes them.
         let dc = self.found.iter().map(|&(i, _)| dist2(c, ix.points[i as usize])).fold(f32::INFINITY, f32::min);
         let u = dc.sqrt() + h + slack;
         let u2 = u * u;
-        for &(i, d2) in &self.found {
-            if d2 <= u2 {
-                let p = ix.points[i as usize];
-                self.cx.push(p[0]);
-                self.cy.push(p[1]);
-                self.cz.push(p[2]);
-                self.cid.push(i);
-            }
+        self.found.retain(|&(_, d2)| d2 <= u2);
+        self.found.sort_unstable_by_key(|&(i, _)| i);
+        for &(i, _) in &self.found {
+            let p = ix.points[i as usize];
+            self.cx.push(p[0]);
+            self.cy.push(p[1]);
+            self.cz.push(p[2]);
+            self.cid.push(i);
         }
     }
 
@@ -664,15 +663,7 @@ fn solve_kernel<const L: usize>((cx, cy, cz, cid): Candidates, (qx, qy, qz): Que
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Deterministic uniform numbers in [0, 1).
-    fn uniform(seed: u64) -> impl FnMut() -> f32 {
-        let mut s = seed;
-        move || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        }
-    }
+    use crate::testing::uniform;
 
     /// A lopsided cloud: a dense blob near the centre and the outermost points all on one side, so
     /// that queries beyond every point on the other side have an inner point as their nearest and
