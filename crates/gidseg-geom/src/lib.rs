@@ -26,6 +26,9 @@ pub mod sample;
 pub mod sparse;
 pub mod voxel;
 
+#[cfg(test)]
+mod testing;
+
 pub use error::{Error, Result};
 pub use neighbors::{NeighborGrid, Neighbors, radius_knn};
 pub use pim::PointIdentity;

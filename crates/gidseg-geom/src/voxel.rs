@@ -571,11 +571,7 @@ mod tests {
     #[test]
     fn coarsened_grid_bins_points_as_a_direct_one() {
         // A ring-like cloud around the origin, negative coordinates and voxel borders included.
-        let mut s = 7u64;
-        let mut r = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut r = crate::testing::uniform(7);
         let mut xyz: Vec<[f32; 3]> =
             (0..20000).map(|_| [r() * 20.0 - 10.0, r() * 20.0 - 10.0, r() * 3.0 - 1.5]).collect();
         xyz.extend([[0.0, 0.0, 0.0], [-0.1, 0.2, -0.2], [0.1, -0.1, 0.3], [-0.2, -0.2, -0.2]]);
