@@ -67,7 +67,8 @@ impl PointIdentity {
 }
 
 /// Features of whole rows of `d2` into `out`; compiled for AVX2 where the CPU has it (eight
-/// exponentials a step) and for the baseline otherwise, with the same results.
+/// exponentials a step) and for the baseline otherwise, with the same results. Not `widest!`: its
+/// AVX-512 copy measured slower here (0.45 against 0.42 ms for the benchmark's 4096 rows).
 fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     #[cfg(target_arch = "x86_64")]
     {
