@@ -14,9 +14,9 @@
 //! around it in one contiguous list: one vectorised pass over the list of the batch's centre column
 //! yields d(c) and the candidates, provably complete when the reach stays inside the list's
 //! neighbourhood; otherwise a search of the [`crate::neighbors::NeighborGrid`] (a coarser one far
-//! from every voxel point) gathers them. Each query of the batch then tests only
-//! the candidates, sixteen queries a vector step with AVX-512 (eight with AVX2; the whole batch loop
-//! is compiled for the CPU's vectors). Queries beyond every voxel point (a scan's raw points
+//! from every voxel point) gathers them. Each query of the batch then tests only the candidates,
+//! sixteen queries a vector step with AVX-512 (eight with AVX2, four otherwise; the whole batch
+//! loop is compiled for the CPU's vectors). Queries beyond every voxel point (a scan's raw points
 //! outside its crop: 7.5 % of them, but before this a third of the time) skip the batches: they
 //! test the outermost voxel points only ([`OUTER_MAX`], against which their answer is provably the
 //! nearest of all, else they take a search of their own). Exact: equal to brute force, ties to the
@@ -266,7 +266,7 @@ impl VoxelIndex {
                     return;
                 }
             }
-            b.run::<8>(q, o);
+            b.run::<4>(q, o);
         });
         out
     }
@@ -381,10 +381,16 @@ impl<'a> Batches<'a> {
             let n = e - s;
             let src = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e], &ix.lid[s..e]);
             let dst = (&mut self.cx, &mut self.cy, &mut self.cz, &mut self.cid);
+            // The lane count tells the code's instruction set: 16 only in [`run_avx512`], 8 only in
+            // [`run_avx2`], 4 in the portable loop.
             #[cfg(target_arch = "x86_64")]
             if L == 16 {
                 // SAFETY: L = 16 only in [`run_avx512`]'s code, on a CPU with AVX-512F.
                 unsafe { compact_avx512(&self.tmp[..n], u * u, src, dst) };
+                return;
+            } else if L == 8 {
+                // SAFETY: L = 8 only in [`run_avx2`]'s code, on a CPU with AVX2.
+                unsafe { compact_avx2(&self.tmp[..n], u * u, src, dst) };
                 return;
             }
             compact(&self.tmp[..n], u * u, src, dst);
@@ -530,14 +536,90 @@ fn compact(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid):
     cz.resize(n, 0.0);
     cid.resize(n, 0);
     let mut m = 0;
-    for j in 0..n {
-        (cx[m], cy[m], cz[m], cid[m]) = (lx[j], ly[j], lz[j], lid[j]);
-        m += (d[j] <= u2) as usize;
+    {
+        // Plain slices, so that the stores do not make the vectors' headers reload every entry.
+        let (sx, sy, sz, si) = (&mut cx[..n], &mut cy[..n], &mut cz[..n], &mut cid[..n]);
+        let (lx, ly, lz, lid) = (&lx[..n], &ly[..n], &lz[..n], &lid[..n]);
+        for j in 0..n {
+            // m <= j < n.
+            (sx[m], sy[m], sz[m], si[m]) = (lx[j], ly[j], lz[j], lid[j]);
+            m += (d[j] <= u2) as usize;
+        }
     }
     cx.truncate(m);
     cy.truncate(m);
     cz.truncate(m);
     cid.truncate(m);
+}
+
+/// Empties the candidate vectors, with capacity for `n` entries each.
+#[cfg(target_arch = "x86_64")]
+fn make_room(n: usize, (cx, cy, cz, cid): Dest) {
+    for v in [cx, cy, cz] {
+        v.clear();
+        v.reserve(n);
+    }
+    cid.clear();
+    cid.reserve(n);
+}
+
+/// Sets the candidate vectors' lengths to `m`.
+///
+/// # Safety
+/// Their first m slots must have been written, within capacity.
+#[cfg(target_arch = "x86_64")]
+unsafe fn set_lens(m: usize, (cx, cy, cz, cid): Dest) {
+    // SAFETY: as the caller guarantees.
+    unsafe {
+        cx.set_len(m);
+        cy.set_len(m);
+        cz.set_len(m);
+        cid.set_len(m);
+    }
+}
+
+/// [`compact`] eight entries a step: the kept lanes packed to the front by one permutation (from
+/// [`crate::simd::LEFT_PACK`]) and all eight stored, the next step overwriting the ones not kept.
+///
+/// # Safety
+/// The CPU must have AVX2; the slices of `src` must be at least as long as `d`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn compact_avx2(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid): Dest) {
+    use std::arch::x86_64::*;
+    let n = d.len();
+    assert!(lx.len() >= n && ly.len() >= n && lz.len() >= n && lid.len() >= n);
+    make_room(n + 8, (&mut *cx, &mut *cy, &mut *cz, &mut *cid));
+    let (px, py, pz, pid) = (cx.as_mut_ptr(), cy.as_mut_ptr(), cz.as_mut_ptr(), cid.as_mut_ptr());
+    let reach = _mm256_set1_ps(u2);
+    let (mut m, mut j) = (0usize, 0usize);
+    while j + 8 <= n {
+        // SAFETY: the loads read lanes j..j + 8 <= n; the stores write eight lanes from m, and
+        // m <= j, so within the capacity n + 8.
+        unsafe {
+            let keep = _mm256_cmp_ps::<_CMP_LE_OQ>(_mm256_loadu_ps(d.as_ptr().add(j)), reach);
+            let bits = _mm256_movemask_ps(keep) as usize;
+            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            for (src, dst) in [(lx, px), (ly, py), (lz, pz)] {
+                let v = _mm256_loadu_ps(src.as_ptr().add(j));
+                _mm256_storeu_ps(dst.add(m), _mm256_permutevar8x32_ps(v, perm));
+            }
+            let id = _mm256_loadu_si256(lid.as_ptr().add(j) as *const __m256i);
+            _mm256_storeu_si256(pid.add(m) as *mut __m256i, _mm256_permutevar8x32_epi32(id, perm));
+            m += bits.count_ones() as usize;
+        }
+        j += 8;
+    }
+    while j < n {
+        // SAFETY: m <= j < n, within capacity.
+        unsafe {
+            (*px.add(m), *py.add(m), *pz.add(m), *pid.add(m)) = (lx[j], ly[j], lz[j], lid[j]);
+        }
+        m += (d[j] <= u2) as usize;
+        j += 1;
+    }
+    // SAFETY: the first m slots of each were written above, within capacity.
+    unsafe { set_lens(m, (cx, cy, cz, cid)) };
 }
 
 /// [`compact`] sixteen entries a step with compressing stores.
@@ -550,12 +632,7 @@ unsafe fn compact_avx512(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx,
     use std::arch::x86_64::*;
     let n = d.len();
     debug_assert!(lx.len() >= n && ly.len() >= n && lz.len() >= n && lid.len() >= n);
-    for v in [&mut *cx, &mut *cy, &mut *cz] {
-        v.clear();
-        v.reserve(n);
-    }
-    cid.clear();
-    cid.reserve(n);
+    make_room(n, (&mut *cx, &mut *cy, &mut *cz, &mut *cid));
     let reach = _mm512_set1_ps(u2);
     let (mut m, mut j) = (0usize, 0usize);
     while j < n {
@@ -576,12 +653,7 @@ unsafe fn compact_avx512(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx,
         j += 16;
     }
     // SAFETY: the first m slots of each were written above, within capacity.
-    unsafe {
-        cx.set_len(m);
-        cy.set_len(m);
-        cz.set_len(m);
-        cid.set_len(m);
-    }
+    unsafe { set_lens(m, (cx, cy, cz, cid)) };
 }
 
 /// One pass over a neighbourhood list (a whole number of blocks of sixteen): each entry's squared
@@ -717,10 +789,10 @@ mod tests {
             }
             assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
         }
-        // The portable batch loop (eight lanes, branch-free compaction) gives what the dispatched
+        // The portable batch loop (four lanes, branch-free compaction) gives what the dispatched
         // one (AVX-512 here, where the CPU has it) does.
         let mut portable = vec![(0u32, f32::INFINITY); queries.len()];
-        Batches::new(&index).run::<8>(&queries, &mut portable);
+        Batches::new(&index).run::<4>(&queries, &mut portable);
         assert_eq!(portable, got);
         let labels: Vec<u16> = (0..pts.len() as u16).map(|i| i % 7).collect();
         let (l, stats) = index.broadcast(&labels, &queries, 5.0, Fallback::Ignore);

@@ -1,4 +1,5 @@
-//! `widest!`: a function compiled three times (AVX-512F, AVX2, baseline) and picked at run time.
+//! Vector helpers: `widest!`, a function compiled three times (AVX-512F, AVX2, baseline) and
+//! picked at run time, and [`LEFT_PACK`], the permutations of AVX2's branch-free compaction.
 //!
 //! The release build targets baseline x86-64 (SSE2), so a plain loop vectorises four lanes wide at
 //! most; the same loop compiled with `#[target_feature]` takes the CPU's vectors. The macro wraps
@@ -45,3 +46,28 @@ macro_rules! widest {
         }
     };
 }
+
+/// For each AVX2 comparison mask of eight lanes, the permutation that packs the kept lanes to the
+/// front, in order (the rest of the lanes follow as 0s and are overwritten by the next store): the
+/// stand-in for AVX-512's compressing store, which AVX2 lacks.
+#[cfg(target_arch = "x86_64")]
+#[repr(align(32))]
+pub(crate) struct LeftPack(pub(crate) [[u32; 8]; 256]);
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) static LEFT_PACK: LeftPack = {
+    let mut t = [[0u32; 8]; 256];
+    let mut mask = 0;
+    while mask < 256 {
+        let (mut m, mut j) = (0, 0);
+        while j < 8 {
+            if mask & (1 << j) != 0 {
+                t[mask][m] = j as u32;
+                m += 1;
+            }
+            j += 1;
+        }
+        mask += 1;
+    }
+    LeftPack(t)
+};
