@@ -459,22 +459,30 @@ impl NeighborGrid {
     /// Every point within squared distance `r2` of q, as packed (squared distance, index) keys in
     /// `s.keys` (replaced), in no order; false (and nothing found) where the ball's rectangle spans
     /// more than 64 columns. One straight pass over each run, filtered without branches (sixteen
-    /// lanes and a compressing store where `WIDE`): for small radii this beats a bounded search,
+    /// lanes and a compressing store where `WIDE`, eight and a packing permutation where `AVX2`):
+    /// for small radii this beats a bounded search,
     /// which keeps its best K sorted at every point it sees.
     #[inline(always)]
-    fn ball_keys<const WIDE: bool>(&self, q: [f32; 3], r2: f32, s: &mut BallScratch) -> bool {
+    fn ball_keys<const WIDE: bool, const AVX2: bool>(&self, q: [f32; 3], r2: f32, s: &mut BallScratch) -> bool {
         let mut len = 0usize;
         let small = self.reach_runs(&Point(q), q, q, r2, |a, b| {
-            if s.d.len() < len + (b - a) {
-                s.d.resize(len + (b - a), 0.0);
-                s.id.resize(len + (b - a), 0);
+            // Eight slots of slack: the AVX2 filter stores whole vectors.
+            let end = len + (b - a) + 8;
+            if s.d.len() < end {
+                s.d.resize(end, 0.0);
+                s.id.resize(end, 0);
             }
             let run = (&self.x[a..b], &self.y[a..b], &self.z[a..b], &self.id[a..b]);
-            let out = (&mut s.d[len..len + (b - a)], &mut s.id[len..len + (b - a)]);
+            let out = (&mut s.d[len..end], &mut s.id[len..end]);
             #[cfg(target_arch = "x86_64")]
             if WIDE {
                 // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
                 len += unsafe { filter_avx512(q, r2, run, out) };
+                return;
+            } else if AVX2 {
+                // SAFETY: AVX2 is set only by callers compiled for AVX2 on a CPU that has it; out
+                // has eight slots beyond the run's length.
+                len += unsafe { filter_avx2(q, r2, run, out) };
                 return;
             }
             len += filter(q, r2, run, out);
@@ -526,6 +534,43 @@ fn filter(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f
         d_out[m] = d;
         i_out[m] = ids[j];
         m += (d <= r2) as usize;
+    }
+    m
+}
+
+/// [`filter`] eight points a step, packed by [`crate::simd::LEFT_PACK`] (same distances: no fused
+/// multiply-add, [`dist2`]'s order of operations). A call of its own: the closure that runs it does
+/// not inherit its caller's target features, so the plain filter ran on SSE there.
+///
+/// # Safety
+/// The CPU must have AVX2; `out`'s slices must be at least eight longer than the run.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn filter_avx2(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f32], &mut [u32])) -> usize {
+    use std::arch::x86_64::*;
+    let n = xs.len();
+    assert!(ys.len() == n && zs.len() == n && ids.len() == n && d_out.len() >= n + 8 && i_out.len() >= n + 8);
+    let (qx, qy, qz, rr) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]), _mm256_set1_ps(r2));
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let (mut m, mut j) = (0usize, 0usize);
+    while j < n {
+        let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - j).min(8) as i32), lane);
+        // SAFETY: the masked loads read lanes j..n only; the stores write eight lanes from
+        // m <= j < n, within out's n + 8 slots.
+        unsafe {
+            let dx = _mm256_sub_ps(qx, _mm256_maskload_ps(xs.as_ptr().add(j), lanes));
+            let dy = _mm256_sub_ps(qy, _mm256_maskload_ps(ys.as_ptr().add(j), lanes));
+            let dz = _mm256_sub_ps(qz, _mm256_maskload_ps(zs.as_ptr().add(j), lanes));
+            let d = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
+            let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(d, rr), _mm256_castsi256_ps(lanes));
+            let bits = _mm256_movemask_ps(keep) as usize;
+            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            _mm256_storeu_ps(d_out.as_mut_ptr().add(m), _mm256_permutevar8x32_ps(d, perm));
+            let id = _mm256_maskload_epi32(ids.as_ptr().add(j) as *const i32, lanes);
+            _mm256_storeu_si256(i_out.as_mut_ptr().add(m) as *mut __m256i, _mm256_permutevar8x32_epi32(id, perm));
+            m += bits.count_ones() as usize;
+        }
+        j += 8;
     }
     m
 }
@@ -786,7 +831,7 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
                     return;
                 }
             }
-            knn_rows::<false>(grid, rows, k, r2, (idx, d2, valid));
+            knn_rows::<false, false>(grid, rows, k, r2, (idx, d2, valid));
         });
     out
 }
@@ -795,14 +840,14 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn knn_rows_avx2(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
-    knn_rows::<false>(g, q, k, r2, out)
+    knn_rows::<false, true>(g, q, k, r2, out)
 }
 
 /// [`knn_rows`] with sixteen-lane filters (same results).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
-    knn_rows::<true>(g, q, k, r2, out)
+    knn_rows::<true, false>(g, q, k, r2, out)
 }
 
 /// The K (`top.len()`) smallest of the ball's keys (`s.keys`, all within squared distance `r2`),
@@ -914,11 +959,17 @@ type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
 /// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
 /// small, else a bounded search.
 #[inline(always)]
-fn knn_rows<const WIDE: bool>(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, r2: f32, (idx, d2, valid): Rows) {
+fn knn_rows<const WIDE: bool, const AVX2: bool>(
+    grid: &NeighborGrid,
+    queries: &[[f32; 3]],
+    k: usize,
+    r2: f32,
+    (idx, d2, valid): Rows,
+) {
     let mut top = vec![0u64; k];
     let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
-        let mut found = if grid.ball_keys::<WIDE>(*q, r2, &mut scratch) {
+        let mut found = if grid.ball_keys::<WIDE, AVX2>(*q, r2, &mut scratch) {
             nearest_keys::<WIDE>(&mut scratch, r2, &mut top)
         } else {
             grid.knn_into(*q, r2, &mut top)
@@ -968,10 +1019,16 @@ mod tests {
         for cell in [0.03f32, 0.1, 0.25, 0.7] {
             let g = NeighborGrid::new(&pts, cell).unwrap();
             let nb = radius_knn(&g, &queries, 16, 0.3);
-            // The portable filter gives what the dispatched one (AVX-512 here, where the CPU has it) does.
+            // The portable filter gives what the dispatched one (AVX-512 or AVX2, where the CPU has it) does.
             let n = queries.len() * 16;
             let mut portable = (vec![0u32; n], vec![0f32; n], vec![false; n]);
-            knn_rows::<false>(&g, &queries, 16, 0.3f32 * 0.3, (&mut portable.0, &mut portable.1, &mut portable.2));
+            knn_rows::<false, false>(
+                &g,
+                &queries,
+                16,
+                0.3f32 * 0.3,
+                (&mut portable.0, &mut portable.1, &mut portable.2),
+            );
             assert_eq!((&portable.0, &portable.1, &portable.2), (&nb.idx, &nb.d2, &nb.valid), "cell {cell}");
             for (qi, q) in queries.iter().enumerate() {
                 let bf = brute(&pts, *q, 16, 0.3 * 0.3);
