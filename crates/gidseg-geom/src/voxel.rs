@@ -13,8 +13,8 @@
 //! A dense grid made for a global one ([`VoxelGrid::new_grouped`], [`VoxelGrid::nested`]) orders its
 //! voxels by the global cell first (x-major) and by the sub-cell within it second, so that every
 //! global voxel is a contiguous range of dense voxels and [`VoxelGrid::coarsen`] merges them in one
-//! pass without sorting again. Every pass is free of data-dependent branches: run sums come from
-//! prefix sums taken at the run starts, and voxel sums are running sums restarted at each new key.
+//! pass without sorting again. Every pass is free of data-dependent branches: run sums and voxel
+//! sums are running sums restarted at each new key.
 
 use crate::error::{Error, Result};
 use gidseg_io::schema::IGNORE;
@@ -45,8 +45,8 @@ struct Scratch {
     keys: Vec<u64>,
     point_run: Vec<u32>,
     run_key: Vec<u64>,
-    run_start: Vec<u32>,
-    run_prefix: Vec<[f64; 4]>,
+    run_count: Vec<u32>,
+    run_sum: Vec<[f64; 4]>,
     run_voxel: Vec<u32>,
     voxel_sum: Vec<[f64; 4]>,
     voxel_key: Vec<u64>,
@@ -220,31 +220,33 @@ widest! {
             *k = b.key(std::array::from_fn(|a| (unsafe { floor_i32(p[a] * inv) } - b.min[a]) as u32));
         }
         // Runs of consecutive points with one key, compacted without branches (a slot is written at
-        // every point and kept only where a run starts), with the prefix sums of xyz and intensity
-        // (f64) before each run's first point: a run's sum is the difference of two prefixes.
+        // every point and kept only where a run starts), each with its own sums of xyz and intensity
+        // (f64, restarted at each run) and its count: the merge below reads one slot of each run.
         grow(&mut s.point_run, n);
         grow(&mut s.run_key, n);
-        grow(&mut s.run_start, n + 1);
-        grow(&mut s.run_prefix, n + 1);
+        grow(&mut s.run_count, n);
+        grow(&mut s.run_sum, n);
         let mut runs = 0usize;
         let mut last = !s.keys[0];
-        let mut prefix = [0f64; 4];
+        let mut acc = [0f64; 4];
+        let mut count = 0u32;
         for i in 0..n {
             let k = s.keys[i];
-            s.run_key[runs] = k;
-            s.run_start[runs] = i as u32;
-            s.run_prefix[runs] = prefix;
-            runs += (k != last) as usize;
-            s.point_run[i] = runs as u32 - 1;
+            let new = k != last;
+            runs += new as usize;
             last = k;
             let p = xyz[i];
             let v = [p[0] as f64, p[1] as f64, p[2] as f64, intensity.map_or(0.0, |int| int[i] as f64)];
             for a in 0..4 {
-                prefix[a] += v[a];
+                acc[a] = if new { v[a] } else { acc[a] + v[a] };
             }
+            count = if new { 1 } else { count + 1 };
+            let r = runs - 1;
+            s.run_key[r] = k;
+            s.run_sum[r] = acc;
+            s.run_count[r] = count;
+            s.point_run[i] = r as u32;
         }
-        s.run_start[runs] = n as u32;
-        s.run_prefix[runs] = prefix;
         // Runs sorted by key, packed with their index in one u64 where that fits, else in a u128.
         let idx_bits = 64 - ((runs - 1) as u64).leading_zeros().min(63);
         let narrow = key_bits + idx_bits <= 64;
@@ -266,8 +268,21 @@ widest! {
         let mut counts = vec![0u32; runs];
         let mut voxels = 0usize;
         let mut last = u64::MAX;
-        let mut acc = [0f64; 5];
+        let mut acc = [0f64; 4];
+        let mut count = 0u32;
         for i in 0..runs {
+            // The run sums are read in key order, at random: fetch the one AHEAD runs on early
+            // (runs outgrow the L2 cache; without this the merge waits on memory at every run).
+            #[cfg(target_arch = "x86_64")]
+            if narrow && i + PREFETCH_AHEAD < runs {
+                let r = (s.packed[i + PREFETCH_AHEAD] & mask) as usize;
+                // SAFETY: a prefetch is only a hint (r < runs <= run_sum's length all the same).
+                unsafe {
+                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                        s.run_sum.as_ptr().add(r) as *const i8,
+                    )
+                };
+            }
             let (k, r) = if narrow {
                 (s.packed[i] >> idx_bits, (s.packed[i] & mask) as usize)
             } else {
@@ -276,16 +291,15 @@ widest! {
             let new = k != last;
             voxels += new as usize;
             last = k;
-            let (p0, p1) = (s.run_prefix[r], s.run_prefix[r + 1]);
-            let c = (s.run_start[r + 1] - s.run_start[r]) as f64;
-            let run = [p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2], p1[3] - p0[3], c];
-            for a in 0..5 {
+            let run = s.run_sum[r];
+            for a in 0..4 {
                 acc[a] = if new { run[a] } else { acc[a] + run[a] };
             }
+            count = if new { s.run_count[r] } else { count + s.run_count[r] };
             let v = voxels - 1;
             s.run_voxel[r] = v as u32;
-            s.voxel_sum[v] = [acc[0], acc[1], acc[2], acc[3]];
-            counts[v] = acc[4] as u32;
+            s.voxel_sum[v] = acc;
+            counts[v] = count;
             s.voxel_key[v] = k;
         }
         counts.truncate(voxels);
@@ -307,6 +321,9 @@ widest! {
         VoxelGrid { size, centroids, intensity, counts, point_voxel, cells, group_shift: b.shift }
     }
 }
+
+/// How many runs ahead the merge fetches run sums.
+const PREFETCH_AHEAD: usize = 16;
 
 /// The power-of-two factor (as a shift) by which `coarse` is a multiple of `fine`, where binning
 /// at `coarse` is exactly binning at `fine` and shifting the cells: `1 / coarse` times the factor
