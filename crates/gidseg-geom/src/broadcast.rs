@@ -19,8 +19,9 @@
 //! loop is compiled for the CPU's vectors). Queries beyond every voxel point (a scan's raw points
 //! outside its crop: 7.5 % of them, but before this a third of the time) skip the batches: they
 //! test the outermost voxel points only ([`OUTER_MAX`], against which their answer is provably the
-//! nearest of all, else they take a search of their own). Exact: equal to brute force, ties to the
-//! lower index.
+//! nearest of all, else they take a search of their own), and of those first the ones in their own
+//! angular sector and two on either side (a quarter of them), whose answer is certain where it is
+//! nearer than the sectors left out can be. Exact: equal to brute force, ties to the lower index.
 
 use crate::error::Result;
 use crate::neighbors::{NeighborGrid, dist2};
@@ -91,10 +92,58 @@ struct Beyond {
     reach2: f32,
     /// Largest xy distance from the centre of a voxel point not in the list (-inf: none).
     inner: f32,
+    /// The listed (outermost) points, in increasing index order.
+    list: PointList,
+    /// Per angular sector around the centre ([`SECTORS`], by [`sector`]): the listed points of it
+    /// and of the [`SECTOR_REACH`] sectors on either side, in increasing index order, at
+    /// `sector_start[s]..sector_start[s + 1]`.
+    sector_start: Vec<u32>,
+    sectors: PointList,
+    /// The sine of the least angle between a sector and the sectors its list leaves out (less a
+    /// margin for rounding): a listed point outside a query's sector list is at least the query's
+    /// xy distance from the centre times this away.
+    sin_gap: f32,
+}
+
+/// Points and their indices, structure-of-arrays, as the solve kernel takes them.
+#[derive(Debug, Clone, Default)]
+struct PointList {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
     id: Vec<u32>,
+}
+
+impl PointList {
+    fn push(&mut self, p: [f32; 3], id: u32) {
+        self.x.push(p[0]);
+        self.y.push(p[1]);
+        self.z.push(p[2]);
+        self.id.push(id);
+    }
+
+    fn range(&self, a: usize, e: usize) -> Candidates<'_> {
+        (&self.x[a..e], &self.y[a..e], &self.z[a..e], &self.id[a..e])
+    }
+}
+
+/// Angular sectors of [`Beyond`]'s list, and how many on either side of its own a sector's list takes.
+const SECTORS: usize = 16;
+const SECTOR_REACH: usize = 2;
+
+/// The sector of the xy offset (dx, dy) from [`Beyond`]'s centre: by the "diamond angle", a
+/// monotonic stand-in for the angle without a trigonometric call (0..4 around the circle).
+#[inline(always)]
+fn sector(dx: f32, dy: f32) -> usize {
+    let (ax, ay) = (dx.abs(), dy.abs());
+    let t = ay / (ax + ay).max(f32::MIN_POSITIVE);
+    let t = match (dx >= 0.0, dy >= 0.0) {
+        (true, true) => t,
+        (false, true) => 2.0 - t,
+        (false, false) => 2.0 + t,
+        (true, false) => 4.0 - t,
+    };
+    ((t * (SECTORS as f32 / 4.0)) as usize).min(SECTORS - 1)
 }
 
 impl Beyond {
@@ -122,12 +171,55 @@ impl Beyond {
         order[..take].sort_unstable();
         for &i in &order[..take] {
             let p = points[i as usize];
-            b.x.push(p[0]);
-            b.y.push(p[1]);
-            b.z.push(p[2]);
-            b.id.push(i);
+            b.list.push(p, i);
         }
+        let sectors: Vec<usize> =
+            b.list.x.iter().zip(&b.list.y).map(|(&x, &y)| sector(x - centre[0], y - centre[1])).collect();
+        b.sector_start.push(0);
+        for s in 0..SECTORS {
+            for (j, &t) in sectors.iter().enumerate() {
+                let apart = (s + SECTORS - t) % SECTORS;
+                if apart.min(SECTORS - apart) <= SECTOR_REACH {
+                    let l = &b.list;
+                    b.sectors.push([l.x[j], l.y[j], l.z[j]], l.id[j]);
+                }
+            }
+            b.sector_start.push(b.sectors.id.len() as u32);
+        }
+        // The true angles of the sector bounds: the bound at diamond angle q + f (quadrant q) lies
+        // at q * 90 degrees + atan(f / (1 - f)); a sector's list leaves out what lies beyond the
+        // SECTOR_REACH sectors on either side.
+        let angle = |k: usize| {
+            let t = k as f64 * 4.0 / SECTORS as f64;
+            let (q, f) = (t.floor(), t - t.floor());
+            q * std::f64::consts::FRAC_PI_2 + (f / (1.0 - f)).atan()
+        };
+        let width = |t: isize| {
+            let t = t.rem_euclid(SECTORS as isize) as usize;
+            angle(t + 1) - angle(t)
+        };
+        let gap = (0..SECTORS as isize)
+            .map(|s| {
+                let side = |dir: isize| (1..=SECTOR_REACH as isize).map(|r| width(s + dir * r)).sum::<f64>();
+                side(-1).min(side(1))
+            })
+            .fold(f64::INFINITY, f64::min);
+        // 1e-3 radians for the rounding of the diamond angles; at most 90 degrees, where the
+        // distance bound stops growing.
+        b.sin_gap = (gap - 1e-3).min(std::f64::consts::FRAC_PI_2).sin() as f32;
         b
+    }
+
+    /// The sector list of q's sector.
+    #[inline(always)]
+    fn sector_list(&self, s: usize) -> Candidates<'_> {
+        let (a, e) = (self.sector_start[s] as usize, self.sector_start[s + 1] as usize);
+        self.sectors.range(a, e)
+    }
+
+    #[inline(always)]
+    fn sector_of(&self, q: [f32; 3]) -> usize {
+        sector(q[0] - self.centre[0], q[1] - self.centre[1])
     }
 
     #[inline(always)]
@@ -136,13 +228,15 @@ impl Beyond {
         dx * dx + dy * dy > self.reach2
     }
 
-    /// Whether a nearest at squared distance `d2` among the list is the nearest of all for q.
+    /// Whether a nearest at squared distance `d2` among the list (`in_sector`: among q's sector
+    /// list) is the nearest of all for q.
     #[inline(always)]
-    fn certain(&self, q: [f32; 3], d2: f32) -> bool {
+    fn certain(&self, q: [f32; 3], d2: f32, in_sector: bool) -> bool {
         let (dx, dy) = (q[0] - self.centre[0], q[1] - self.centre[1]);
         let rq = (dx * dx + dy * dy).sqrt();
         let slack = 1e-5 * (1.0 + rq + self.inner.max(0.0));
-        d2.sqrt() + slack < rq - self.inner
+        let d = d2.sqrt() + slack;
+        d < rq - self.inner && (!in_sector || d < rq * self.sin_gap)
     }
 }
 
@@ -461,25 +555,26 @@ impl<'a> Batches<'a> {
         self.solve_beyond::<L>(queries, out);
     }
 
-    /// The queries beyond every voxel point (in `far`), against [`Beyond`]'s list, BATCH_MAX at a
-    /// time; the few whose answer is not certain take a search of their own.
+    /// The queries beyond every voxel point (in `far`): each run of consecutive ones in one sector
+    /// (BATCH_MAX at most) against its sector's list, those not certain from it against
+    /// [`Beyond`]'s whole list; the few whose answer is still not certain take a search of their own.
     #[inline(always)]
     fn solve_beyond<const L: usize>(&mut self, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
         let far = std::mem::take(&mut self.far);
         let b = &self.index.beyond;
+        let sectors: Vec<u8> = far.iter().map(|&qi| b.sector_of(queries[qi as usize]) as u8).collect();
+        let mut retry = Vec::new();
+        let mut i = 0;
+        while i < far.len() {
+            let end = far.len().min(i + BATCH_MAX);
+            let j = i + 1 + sectors[i + 1..end].iter().take_while(|&&s| s == sectors[i]).count();
+            let list = b.sector_list(sectors[i] as usize);
+            self.solve_far::<L>(queries, &far[i..j], list, true, out, &mut retry);
+            i = j;
+        }
         let mut uncertain = Vec::new();
-        for block in far.chunks(BATCH_MAX) {
-            let padded = self.load::<L>(block.iter().map(|&qi| queries[qi as usize]));
-            let q = (&self.qx[..padded], &self.qy[..padded], &self.qz[..padded]);
-            solve_kernel::<L>((&b.x, &b.y, &b.z, &b.id), q, (&mut self.best_d[..padded], &mut self.best_i[..padded]));
-            for (j, &qi) in block.iter().enumerate() {
-                let (d, id) = (self.best_d[j], self.best_i[j]);
-                if b.certain(queries[qi as usize], d) {
-                    out[qi as usize] = (id, d);
-                } else {
-                    uncertain.push(qi);
-                }
-            }
+        for block in retry.chunks(BATCH_MAX) {
+            self.solve_far::<L>(queries, block, b.list.range(0, b.list.id.len()), false, out, &mut uncertain);
         }
         for qi in uncertain {
             let q = queries[qi as usize];
@@ -487,6 +582,31 @@ impl<'a> Batches<'a> {
             self.solve::<L>(&[q], std::slice::from_mut(&mut out[qi as usize]));
         }
         self.far = far;
+    }
+
+    /// The far queries `block` (BATCH_MAX at most) against `list` (of [`Beyond`]: q's sector list
+    /// where `in_sector`): each certain answer into `out`, the other queries onto `rest`.
+    #[inline(always)]
+    fn solve_far<const L: usize>(
+        &mut self,
+        queries: &[[f32; 3]],
+        block: &[u32],
+        list: Candidates,
+        in_sector: bool,
+        out: &mut [(u32, f32)],
+        rest: &mut Vec<u32>,
+    ) {
+        let padded = self.load::<L>(block.iter().map(|&qi| queries[qi as usize]));
+        let q = (&self.qx[..padded], &self.qy[..padded], &self.qz[..padded]);
+        solve_kernel::<L>(list, q, (&mut self.best_d[..padded], &mut self.best_i[..padded]));
+        for (l, &qi) in block.iter().enumerate() {
+            let (d, id) = (self.best_d[l], self.best_i[l]);
+            if self.index.beyond.certain(queries[qi as usize], d, in_sector) {
+                out[qi as usize] = (id, d);
+            } else {
+                rest.push(qi);
+            }
+        }
     }
 
     /// Up to BATCH_MAX queries into `qx`, `qy`, `qz`, padded to whole vectors of L lanes, with no
@@ -755,6 +875,64 @@ mod tests {
             })
             .collect();
         assert!(queries.iter().all(|&q| index.beyond.holds(q)));
+        for (q, &(i, d2)) in queries.iter().zip(&index.nearest(&queries)) {
+            let best = (0..pts.len())
+                .map(|j| (dist2(*q, pts[j]), j as u32))
+                .fold((f32::INFINITY, 0), |a, b| if b.0 < a.0 { b } else { a });
+            assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
+        }
+    }
+
+    /// A disc of voxel points like a cropped scan's and rings of queries beyond it in every
+    /// direction, as a scan's raw points outside its crop: most are answered from their sector's
+    /// list, all exactly.
+    #[test]
+    fn queries_beyond_a_disc_are_exact_in_every_sector() {
+        let mut r = uniform(17);
+        let pts: Vec<[f32; 3]> = (0..3000)
+            .map(|_| {
+                let (rad, t) = (30.0 * r().sqrt(), r() * std::f32::consts::TAU);
+                [rad * t.cos(), rad * t.sin(), r() * 3.0 - 1.5]
+            })
+            .collect();
+        let index = VoxelIndex::new(&pts).unwrap();
+        let queries: Vec<[f32; 3]> = (0..3000)
+            .map(|i| {
+                let t = (i % 1000) as f32 / 1000.0 * std::f32::consts::TAU;
+                let rad = 31.0 + (i / 1000) as f32 * 20.0;
+                [rad * t.cos(), rad * t.sin(), r() * 4.0 - 2.0]
+            })
+            .collect();
+        let b = &index.beyond;
+        let certain_in_sector = queries
+            .iter()
+            .filter(|&&q| {
+                let list = b.sector_list(b.sector_of(q));
+                let d = (0..list.0.len())
+                    .map(|j| dist2(q, [list.0[j], list.1[j], list.2[j]]))
+                    .fold(f32::INFINITY, f32::min);
+                b.holds(q) && b.certain(q, d, true)
+            })
+            .count();
+        assert!(certain_in_sector > queries.len() * 9 / 10, "{certain_in_sector} of {}", queries.len());
+        // The bound behind it: a point whose sector is more than SECTOR_REACH sectors from a
+        // query's lies at least the query's xy distance from the centre times sin_gap away (in xy),
+        // wherever either lies.
+        let mut tight = f32::INFINITY;
+        for _ in 0..200_000 {
+            let (rq, tq) = (30.0 + r() * 60.0, r() * std::f32::consts::TAU);
+            let (rp, tp) = (40.0 * r(), r() * std::f32::consts::TAU);
+            let (qx, qy) = (rq * tq.cos(), rq * tq.sin());
+            let (px, py) = (rp * tp.cos(), rp * tp.sin());
+            let apart = (sector(qx, qy) + SECTORS - sector(px, py)) % SECTORS;
+            if apart.min(SECTORS - apart) > SECTOR_REACH {
+                let d = ((qx - px).powi(2) + (qy - py).powi(2)).sqrt();
+                tight = tight.min(d / (rq * b.sin_gap));
+            }
+        }
+        // At least 1, and not loose (sin_gap is the least angle's sine, less 1e-3 radians; random
+        // pairs come within a few per cent of the worst case).
+        assert!((1.0..1.1).contains(&tight), "{tight}");
         for (q, &(i, d2)) in queries.iter().zip(&index.nearest(&queries)) {
             let best = (0..pts.len())
                 .map(|j| (dist2(*q, pts[j]), j as u32))
