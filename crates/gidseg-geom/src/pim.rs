@@ -113,7 +113,9 @@ pub fn exp_f32(x: f32) -> f32 {
         * r
         + 0.5;
     let e = p * r2 + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // SAFETY: n is a whole number within -126..=127 (xc is clamped). Not `as i32`: its saturating
+    // rules cost fifteen vector instructions a step, twice the rest of the exponential.
+    let scale = f32::from_bits(((unsafe { n.to_int_unchecked::<i32>() } + 127) as u32) << 23);
     let v = e * scale;
     if x < -87.33654 { 0.0 } else { v }
 }
