@@ -230,8 +230,12 @@ widest! {
         let mut last = !s.keys[0];
         let mut acc = [0f64; 4];
         let mut count = 0u32;
+        // Plain slices: through the scratch struct's vectors every store would make the compiler
+        // reload the other vectors' pointers and lengths.
+        let (keys, run_key, run_sum, run_count, point_run) =
+            (&s.keys[..n], &mut s.run_key[..n], &mut s.run_sum[..n], &mut s.run_count[..n], &mut s.point_run[..n]);
         for i in 0..n {
-            let k = s.keys[i];
+            let k = keys[i];
             let new = k != last;
             runs += new as usize;
             last = k;
@@ -242,10 +246,10 @@ widest! {
             }
             count = if new { 1 } else { count + 1 };
             let r = runs - 1;
-            s.run_key[r] = k;
-            s.run_sum[r] = acc;
-            s.run_count[r] = count;
-            s.point_run[i] = r as u32;
+            run_key[r] = k;
+            run_sum[r] = acc;
+            run_count[r] = count;
+            point_run[i] = r as u32;
         }
         // Runs sorted by key, packed with their index in one u64 where that fits, else in a u128.
         let idx_bits = 64 - ((runs - 1) as u64).leading_zeros().min(63);
@@ -270,37 +274,41 @@ widest! {
         let mut last = u64::MAX;
         let mut acc = [0f64; 4];
         let mut count = 0u32;
+        let (run_sum, run_count) = (&s.run_sum[..runs], &s.run_count[..runs]);
+        let (run_voxel, voxel_sum, voxel_key) =
+            (&mut s.run_voxel[..runs], &mut s.voxel_sum[..runs], &mut s.voxel_key[..runs]);
+        let (packed, wide) = (&s.packed[..], &s.wide[..]);
         for i in 0..runs {
             // The run sums are read in key order, at random: fetch the one AHEAD runs on early
             // (runs outgrow the L2 cache; without this the merge waits on memory at every run).
             #[cfg(target_arch = "x86_64")]
             if narrow && i + PREFETCH_AHEAD < runs {
-                let r = (s.packed[i + PREFETCH_AHEAD] & mask) as usize;
+                let r = (packed[i + PREFETCH_AHEAD] & mask) as usize;
                 // SAFETY: a prefetch is only a hint (r < runs <= run_sum's length all the same).
                 unsafe {
                     std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                        s.run_sum.as_ptr().add(r) as *const i8,
+                        run_sum.as_ptr().add(r) as *const i8,
                     )
                 };
             }
             let (k, r) = if narrow {
-                (s.packed[i] >> idx_bits, (s.packed[i] & mask) as usize)
+                (packed[i] >> idx_bits, (packed[i] & mask) as usize)
             } else {
-                ((s.wide[i] >> 32) as u64, s.wide[i] as u32 as usize)
+                ((wide[i] >> 32) as u64, wide[i] as u32 as usize)
             };
             let new = k != last;
             voxels += new as usize;
             last = k;
-            let run = s.run_sum[r];
+            let run = run_sum[r];
             for a in 0..4 {
                 acc[a] = if new { run[a] } else { acc[a] + run[a] };
             }
-            count = if new { s.run_count[r] } else { count + s.run_count[r] };
+            count = if new { run_count[r] } else { count + run_count[r] };
             let v = voxels - 1;
-            s.run_voxel[r] = v as u32;
-            s.voxel_sum[v] = acc;
+            run_voxel[r] = v as u32;
+            voxel_sum[v] = acc;
             counts[v] = count;
-            s.voxel_key[v] = k;
+            voxel_key[v] = k;
         }
         counts.truncate(voxels);
         let sums = &s.voxel_sum[..voxels];
@@ -424,7 +432,9 @@ impl VoxelGrid {
         grow(&mut s.coarse_sum, fine);
         grow(&mut s.coarse_cell, fine);
         grow(&mut s.fine_to_coarse, fine);
-        let (sums, cells, fine_to_coarse) = (&mut s.coarse_sum, &mut s.coarse_cell, &mut s.fine_to_coarse);
+        // Plain slices (see `bin_points`).
+        let (sums, cells, fine_to_coarse) =
+            (&mut s.coarse_sum[..fine], &mut s.coarse_cell[..fine], &mut s.fine_to_coarse[..fine]);
         let (mut coarse, mut last, mut acc) = (0usize, [i32::MIN; 3], [0f64; 5]);
         for i in 0..fine {
             let v = at(i);
