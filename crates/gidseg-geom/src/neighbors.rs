@@ -859,15 +859,17 @@ fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Row
 /// the point index), eight keys a vector step and without data-dependent branches; a trimmed set
 /// that is still large, or one short of K (then the whole ball), takes select + sort instead.
 #[inline(always)]
-fn nearest_keys<const WIDE: bool>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+fn nearest_keys<const WIDE: bool, const AVX2: bool>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
     let (n, k) = (s.keys.len(), top.len());
     if n > k {
         let cut = pack(r2 * (1.5 * k as f32 / n as f32), u32::MAX);
         s.trimmed.clear();
         s.trimmed.resize(n, 0);
         let mut m = 0;
-        for &key in &s.keys {
-            s.trimmed[m] = key;
+        // Plain slices, so that each store does not reload the vectors' pointers and lengths.
+        let (keys, trimmed) = (&s.keys[..n], &mut s.trimmed[..n]);
+        for &key in keys {
+            trimmed[m] = key;
             m += (key <= cut) as usize;
         }
         s.trimmed.truncate(m);
@@ -883,6 +885,9 @@ fn nearest_keys<const WIDE: bool>(s: &mut BallScratch, r2: f32, top: &mut [u64])
         if WIDE {
             // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
             unsafe { rank_into_avx512(keys, &mut s.ranked) };
+        } else if AVX2 {
+            // SAFETY: AVX2 is set only by callers compiled for AVX2 on a CPU that has it.
+            unsafe { rank_into_avx2(keys, &mut s.ranked) };
         } else {
             rank_into(keys, &mut s.ranked);
         }
@@ -954,6 +959,47 @@ unsafe fn rank_into_avx512(keys: &[u64], ranked: &mut [u64]) {
     }
 }
 
+/// [`rank_into`] with AVX2: eight keys in two vectors of four, each count kept in its lane. AVX2
+/// compares 64-bit lanes as signed only, which suits the keys: their top bit, the sign of a squared
+/// distance, is 0.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn rank_into_avx2(keys: &[u64], ranked: &mut [u64]) {
+    use std::arch::x86_64::*;
+    debug_assert!(keys.iter().all(|&k| k >> 63 == 0));
+    let (n, sink) = (keys.len(), ranked.len() - 1);
+    for i0 in (0..n).step_by(8) {
+        let m = (n - i0).min(8);
+        let mut ki = [i64::MAX; 8];
+        for (l, k) in ki[..m].iter_mut().enumerate() {
+            *k = keys[i0 + l] as i64;
+        }
+        // SAFETY: ki and r hold eight i64 each, two vectors of four.
+        unsafe {
+            let (a, b) = (
+                _mm256_loadu_si256(ki.as_ptr() as *const __m256i),
+                _mm256_loadu_si256(ki.as_ptr().add(4) as *const __m256i),
+            );
+            let (mut ra, mut rb) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+            for &kj in keys {
+                let k = _mm256_set1_epi64x(kj as i64);
+                // A lane above kj compares to -1: subtracting it counts kj as a smaller key.
+                ra = _mm256_sub_epi64(ra, _mm256_cmpgt_epi64(a, k));
+                rb = _mm256_sub_epi64(rb, _mm256_cmpgt_epi64(b, k));
+            }
+            let mut r = [0i64; 8];
+            _mm256_storeu_si256(r.as_mut_ptr() as *mut __m256i, ra);
+            _mm256_storeu_si256(r.as_mut_ptr().add(4) as *mut __m256i, rb);
+            for l in 0..m {
+                ranked[(r[l] as usize).min(sink)] = keys[i0 + l];
+            }
+        }
+    }
+}
+
 type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
 
 /// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
@@ -970,7 +1016,7 @@ fn knn_rows<const WIDE: bool, const AVX2: bool>(
     let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
         let mut found = if grid.ball_keys::<WIDE, AVX2>(*q, r2, &mut scratch) {
-            nearest_keys::<WIDE>(&mut scratch, r2, &mut top)
+            nearest_keys::<WIDE, AVX2>(&mut scratch, r2, &mut top)
         } else {
             grid.knn_into(*q, r2, &mut top)
         };
@@ -1062,15 +1108,22 @@ mod tests {
             want.truncate(16);
             let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
             let mut top = vec![0u64; 16];
-            let found = nearest_keys::<false>(&mut s, r2, &mut top);
+            let found = nearest_keys::<false, false>(&mut s, r2, &mut top);
             assert_eq!(found, want.len(), "n {n}");
             assert_eq!(&top[..found], &want[..], "n {n}");
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx512f") {
-                let mut s = BallScratch { keys, ..Default::default() };
+                let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
                 // SAFETY: the CPU has AVX-512F (checked just above).
                 let found = unsafe { nearest_keys_avx512(&mut s, r2, &mut top) };
                 assert_eq!(&top[..found], &want[..], "n {n}, AVX-512");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
+                // SAFETY: the CPU has AVX2 (checked just above).
+                let found = unsafe { nearest_keys_avx2(&mut s, r2, &mut top) };
+                assert_eq!(&top[..found], &want[..], "n {n}, AVX2");
             }
         }
     }
@@ -1078,7 +1131,13 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     fn nearest_keys_avx512(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
-        nearest_keys::<true>(s, r2, top)
+        nearest_keys::<true, false>(s, r2, top)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn nearest_keys_avx2(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+        nearest_keys::<false, true>(s, r2, top)
     }
 
     /// The k nearest at any distance equal brute force (ties to the lower index) whatever the
