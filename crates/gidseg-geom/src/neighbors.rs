@@ -141,7 +141,8 @@ impl NeighborGrid {
             inv_cell: 1.0 / cell,
             n,
             eps: scale * 4e-6,
-            start: vec![0; cells + 1],
+            // Two slots more during the sort (see below), one cut off after it.
+            start: vec![0; cells + 2],
             x: Vec::with_capacity(points.len()),
             y: Vec::with_capacity(points.len()),
             z: Vec::with_capacity(points.len()),
@@ -152,27 +153,31 @@ impl NeighborGrid {
             .iter()
             .map(|p| ((g.coord(p[0], 0) * n[1] + g.coord(p[1], 1)) * n[2] + g.coord(p[2], 2)) as u32)
             .collect();
+        // A counting sort without a copy of the starts: cell c counted at c + 2, so that after the
+        // prefix sums start[c + 1] is c's first slot; it serves as c's cursor while the points are
+        // placed, which leaves it at c's end, that is c + 1's first slot.
+        let start = &mut g.start[..];
         for &c in &of {
-            g.start[c as usize + 1] += 1;
+            start[c as usize + 2] += 1;
         }
         let mut acc = 0u32;
-        for s in g.start.iter_mut() {
+        for s in start.iter_mut() {
             acc += *s;
             *s = acc;
         }
-        let mut fill = g.start.clone();
         // Every slot is written exactly once (the cells' ranges tile 0..n), so the point arrays
         // are filled in place, not zeroed first.
         let (x, y, z, id) =
             (g.x.spare_capacity_mut(), g.y.spare_capacity_mut(), g.z.spare_capacity_mut(), g.id.spare_capacity_mut());
         for (i, (&c, p)) in of.iter().zip(points).enumerate() {
-            let slot = fill[c as usize] as usize;
-            fill[c as usize] += 1;
+            let slot = start[c as usize + 1] as usize;
+            start[c as usize + 1] += 1;
             x[slot].write(p[0]);
             y[slot].write(p[1]);
             z[slot].write(p[2]);
             id[slot].write(i as u32);
         }
+        g.start.truncate(cells + 1);
         // SAFETY: the counting sort above wrote all points.len() slots of each array.
         unsafe {
             g.x.set_len(points.len());
