@@ -67,10 +67,8 @@ pub struct VoxelIndex {
     origin: [f32; 2],
     n: [usize; 2],
     start: Vec<u32>,
-    lx: Vec<f32>,
-    ly: Vec<f32>,
-    lz: Vec<f32>,
-    lid: Vec<u32>,
+    /// The neighbourhood lists, list c at `start[c]..start[c + 1]`.
+    lists: PointList,
     beyond: Beyond,
 }
 
@@ -124,6 +122,10 @@ impl PointList {
 
     fn range(&self, a: usize, e: usize) -> Candidates<'_> {
         (&self.x[a..e], &self.y[a..e], &self.z[a..e], &self.id[a..e])
+    }
+
+    fn all(&self) -> Candidates<'_> {
+        self.range(0, self.id.len())
     }
 }
 
@@ -274,15 +276,18 @@ impl VoxelIndex {
             *s = acc;
         }
         let total = acc as usize;
-        let (mut lx, mut ly, mut lz) =
-            (vec![f32::INFINITY; total], vec![f32::INFINITY; total], vec![f32::INFINITY; total]);
-        let mut lid = vec![u32::MAX; total];
+        let mut lists = PointList {
+            x: vec![f32::INFINITY; total],
+            y: vec![f32::INFINITY; total],
+            z: vec![f32::INFINITY; total],
+            id: vec![u32::MAX; total],
+        };
         let mut fill = start.clone();
         for (i, (&c, p)) in cols.iter().zip(points).enumerate() {
             targets(n, c, |t| {
                 let j = fill[t] as usize;
                 fill[t] += 1;
-                (lx[j], ly[j], lz[j], lid[j]) = (p[0], p[1], p[2], i as u32);
+                (lists.x[j], lists.y[j], lists.z[j], lists.id[j]) = (p[0], p[1], p[2], i as u32);
             });
         }
         Ok(VoxelIndex {
@@ -292,10 +297,7 @@ impl VoxelIndex {
             origin: [lo[0], lo[1]],
             n,
             start,
-            lx,
-            ly,
-            lz,
-            lid,
+            lists,
             beyond: Beyond::new(points, lo, hi),
         })
     }
@@ -463,8 +465,8 @@ impl<'a> Batches<'a> {
         let (s, e, margin_box, margin_c) = ix.list_for(lo, hi);
         self.tmp.clear();
         self.tmp.resize(e - s, 0.0);
-        let list = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e]);
-        let d2c = list_pass_kernel::<L>(c, lo, hi, list, &mut self.tmp);
+        let list = ix.lists.range(s, e);
+        let d2c = list_pass_kernel::<L>(c, lo, hi, (list.0, list.1, list.2), &mut self.tmp);
         let dc = d2c.sqrt();
         let u = dc + h + slack;
         self.cx.clear();
@@ -473,7 +475,7 @@ impl<'a> Batches<'a> {
         self.cid.clear();
         if dc + slack <= margin_c && u + slack <= margin_box {
             let n = e - s;
-            let src = (&ix.lx[s..e], &ix.ly[s..e], &ix.lz[s..e], &ix.lid[s..e]);
+            let src = list;
             let dst = (&mut self.cx, &mut self.cy, &mut self.cz, &mut self.cid);
             // The lane count tells the code's instruction set: 16 only in [`run_avx512`], 8 only in
             // [`run_avx2`], 4 in the portable loop.
@@ -574,7 +576,7 @@ impl<'a> Batches<'a> {
         }
         let mut uncertain = Vec::new();
         for block in retry.chunks(BATCH_MAX) {
-            self.solve_far::<L>(queries, block, b.list.range(0, b.list.id.len()), false, out, &mut uncertain);
+            self.solve_far::<L>(queries, block, b.list.all(), false, out, &mut uncertain);
         }
         for qi in uncertain {
             let q = queries[qi as usize];
@@ -968,7 +970,7 @@ mod tests {
             assert_eq!((i, d2), (best.1, best.0), "query {q:?}");
         }
         // The portable batch loop (four lanes, branch-free compaction) gives what the dispatched
-        // one (AVX-512 here, where the CPU has it) does.
+        // one (AVX-512 or AVX2, where the CPU has it) does.
         let mut portable = vec![(0u32, f32::INFINITY); queries.len()];
         Batches::new(&index).run::<4>(&queries, &mut portable);
         assert_eq!(portable, got);
