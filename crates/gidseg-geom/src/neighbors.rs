@@ -16,6 +16,7 @@
 //! search of the crate.
 
 use crate::error::{Error, Result};
+use crate::simd::isa;
 use rayon::prelude::*;
 
 /// Squared Euclidean distance, the one formula every search and test uses.
@@ -464,11 +465,10 @@ impl NeighborGrid {
     /// Every point within squared distance `r2` of q, as packed (squared distance, index) keys in
     /// `s.keys` (replaced), in no order; false (and nothing found) where the ball's rectangle spans
     /// more than 64 columns. One straight pass over each run, filtered without branches (sixteen
-    /// lanes and a compressing store where `WIDE`, eight and a packing permutation where `AVX2`):
-    /// for small radii this beats a bounded search,
-    /// which keeps its best K sorted at every point it sees.
+    /// lanes and a compressing store with AVX-512, eight and a packing permutation with AVX2): for
+    /// small radii this beats a bounded search, which keeps its best K sorted at every point it sees.
     #[inline(always)]
-    fn ball_keys<const WIDE: bool, const AVX2: bool>(&self, q: [f32; 3], r2: f32, s: &mut BallScratch) -> bool {
+    fn ball_keys<const ISA: u8>(&self, q: [f32; 3], r2: f32, s: &mut BallScratch) -> bool {
         let mut len = 0usize;
         let small = self.reach_runs(&Point(q), q, q, r2, |a, b| {
             // Eight slots of slack: the AVX2 filter stores whole vectors.
@@ -480,12 +480,12 @@ impl NeighborGrid {
             let run = (&self.x[a..b], &self.y[a..b], &self.z[a..b], &self.id[a..b]);
             let out = (&mut s.d[len..end], &mut s.id[len..end]);
             #[cfg(target_arch = "x86_64")]
-            if WIDE {
-                // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
+            if ISA == isa::AVX512 {
+                // SAFETY: ISA is AVX512 only in callers compiled for AVX-512F on a CPU that has it.
                 len += unsafe { filter_avx512(q, r2, run, out) };
                 return;
-            } else if AVX2 {
-                // SAFETY: AVX2 is set only by callers compiled for AVX2 on a CPU that has it; out
+            } else if ISA == isa::AVX2 {
+                // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it; out
                 // has eight slots beyond the run's length.
                 len += unsafe { filter_avx2(q, r2, run, out) };
                 return;
@@ -836,7 +836,7 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
                     return;
                 }
             }
-            knn_rows::<false, false>(grid, rows, k, r2, (idx, d2, valid));
+            knn_rows::<{ isa::BASELINE }>(grid, rows, k, r2, (idx, d2, valid));
         });
     out
 }
@@ -845,14 +845,14 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn knn_rows_avx2(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
-    knn_rows::<false, true>(g, q, k, r2, out)
+    knn_rows::<{ isa::AVX2 }>(g, q, k, r2, out)
 }
 
 /// [`knn_rows`] with sixteen-lane filters (same results).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
-    knn_rows::<true, false>(g, q, k, r2, out)
+    knn_rows::<{ isa::AVX512 }>(g, q, k, r2, out)
 }
 
 /// The K (`top.len()`) smallest of the ball's keys (`s.keys`, all within squared distance `r2`),
@@ -864,7 +864,7 @@ fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Row
 /// the point index), eight keys a vector step and without data-dependent branches; a trimmed set
 /// that is still large, or one short of K (then the whole ball), takes select + sort instead.
 #[inline(always)]
-fn nearest_keys<const WIDE: bool, const AVX2: bool>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
+fn nearest_keys<const ISA: u8>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
     let (n, k) = (s.keys.len(), top.len());
     if n > k {
         let cut = pack(r2 * (1.5 * k as f32 / n as f32), u32::MAX);
@@ -887,11 +887,11 @@ fn nearest_keys<const WIDE: bool, const AVX2: bool>(s: &mut BallScratch, r2: f32
         s.ranked.clear();
         s.ranked.resize(k + 1, 0);
         #[cfg(target_arch = "x86_64")]
-        if WIDE {
-            // SAFETY: WIDE is set only by callers compiled for AVX-512F on a CPU that has it.
+        if ISA == isa::AVX512 {
+            // SAFETY: ISA is AVX512 only in callers compiled for AVX-512F on a CPU that has it.
             unsafe { rank_into_avx512(keys, &mut s.ranked) };
-        } else if AVX2 {
-            // SAFETY: AVX2 is set only by callers compiled for AVX2 on a CPU that has it.
+        } else if ISA == isa::AVX2 {
+            // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it.
             unsafe { rank_into_avx2(keys, &mut s.ranked) };
         } else {
             rank_into(keys, &mut s.ranked);
@@ -1010,18 +1010,12 @@ type Rows<'a> = (&'a mut [u32], &'a mut [f32], &'a mut [bool]);
 /// The rows of [`radius_knn`] for `queries`: every point of the ball sorted where the ball is
 /// small, else a bounded search.
 #[inline(always)]
-fn knn_rows<const WIDE: bool, const AVX2: bool>(
-    grid: &NeighborGrid,
-    queries: &[[f32; 3]],
-    k: usize,
-    r2: f32,
-    (idx, d2, valid): Rows,
-) {
+fn knn_rows<const ISA: u8>(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, r2: f32, (idx, d2, valid): Rows) {
     let mut top = vec![0u64; k];
     let mut scratch = BallScratch::default();
     for (row, q) in queries.iter().enumerate() {
-        let mut found = if grid.ball_keys::<WIDE, AVX2>(*q, r2, &mut scratch) {
-            nearest_keys::<WIDE, AVX2>(&mut scratch, r2, &mut top)
+        let mut found = if grid.ball_keys::<ISA>(*q, r2, &mut scratch) {
+            nearest_keys::<ISA>(&mut scratch, r2, &mut top)
         } else {
             grid.knn_into(*q, r2, &mut top)
         };
@@ -1073,7 +1067,7 @@ mod tests {
             // The portable filter gives what the dispatched one (AVX-512 or AVX2, where the CPU has it) does.
             let n = queries.len() * 16;
             let mut portable = (vec![0u32; n], vec![0f32; n], vec![false; n]);
-            knn_rows::<false, false>(
+            knn_rows::<{ isa::BASELINE }>(
                 &g,
                 &queries,
                 16,
@@ -1113,7 +1107,7 @@ mod tests {
             want.truncate(16);
             let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
             let mut top = vec![0u64; 16];
-            let found = nearest_keys::<false, false>(&mut s, r2, &mut top);
+            let found = nearest_keys::<{ isa::BASELINE }>(&mut s, r2, &mut top);
             assert_eq!(found, want.len(), "n {n}");
             assert_eq!(&top[..found], &want[..], "n {n}");
             #[cfg(target_arch = "x86_64")]
@@ -1136,13 +1130,13 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     fn nearest_keys_avx512(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
-        nearest_keys::<true, false>(s, r2, top)
+        nearest_keys::<{ isa::AVX512 }>(s, r2, top)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn nearest_keys_avx2(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
-        nearest_keys::<false, true>(s, r2, top)
+        nearest_keys::<{ isa::AVX2 }>(s, r2, top)
     }
 
     /// The k nearest at any distance equal brute force (ties to the lower index) whatever the

@@ -1,5 +1,6 @@
 //! Vector helpers: `widest!`, a function compiled three times (AVX-512F, AVX2, baseline) and
-//! picked at run time, and [`LEFT_PACK`], the permutations of AVX2's branch-free compaction.
+//! picked at run time, [`isa`], which names the copy a generic kernel is compiled for, and
+//! [`LEFT_PACK`], the permutations of AVX2's branch-free compaction.
 //!
 //! The release build targets baseline x86-64 (SSE2), so a plain loop vectorises four lanes wide at
 //! most; the same loop compiled with `#[target_feature]` takes the CPU's vectors. The macro wraps
@@ -71,3 +72,11 @@ pub(crate) static LEFT_PACK: LeftPack = {
     }
     LeftPack(t)
 };
+
+/// The instruction set a copy of a kernel is compiled for, as its const generic argument
+/// (`fn kernel<const ISA: u8>`), so that it calls the intrinsics of that set and no other.
+pub(crate) mod isa {
+    pub(crate) const BASELINE: u8 = 0;
+    pub(crate) const AVX2: u8 = 1;
+    pub(crate) const AVX512: u8 = 2;
+}
