@@ -24,28 +24,77 @@ pub struct Cropped {
 
 /// Keeps the points with `x^2 + y^2 < radius^2` (around the sensor at the origin) and finite z.
 pub fn crop_xy(xyz: &[[f32; 3]], intensity: &[f32], radius: f32) -> Cropped {
-    let r2 = radius * radius;
     let n = xyz.len().min(intensity.len());
     let mut out =
         Cropped { xyz: Vec::with_capacity(n), intensity: Vec::with_capacity(n), index: Vec::with_capacity(n) };
-    // Every point written to the next free slot, which is taken only where the point is kept: no
-    // branch on the data, and no capacity check a point (the spare capacity holds all n).
-    let (ox, oi, on) =
-        (out.xyz.spare_capacity_mut(), out.intensity.spare_capacity_mut(), out.index.spare_capacity_mut());
-    let mut m = 0;
-    for (i, (p, &v)) in xyz[..n].iter().zip(&intensity[..n]).enumerate() {
-        ox[m].write(*p);
-        oi[m].write(v);
-        on[m].write(i as u32);
-        m += (p[0] * p[0] + p[1] * p[1] < r2 && p[2].is_finite()) as usize;
-    }
-    // SAFETY: slots 0..m were written (m <= n = the capacity of each).
+    let m = crop_into(&xyz[..n], &intensity[..n], radius * radius, &mut out);
+    // SAFETY: crop_into wrote slots 0..m of each (m <= n = the capacity of each).
     unsafe {
         out.xyz.set_len(m);
         out.intensity.set_len(m);
         out.index.set_len(m);
     }
     out
+}
+
+/// Points kept by [`crop_xy`] a block of [`CROP_BLOCK`]: a scan's points come ring by ring, and the
+/// points outside the circle come in long runs (the far parts of a ring), so most blocks are kept
+/// or dropped whole, and a whole block is one copy instead of a slot a point.
+const CROP_BLOCK: usize = 8;
+
+widest! {
+    /// The crop's kept points written to the front of `out`'s spare capacity (which holds all of
+    /// `xyz`); returns how many.
+    fn crop_into(xyz: &[[f32; 3]], intensity: &[f32], r2: f32, out: &mut Cropped) -> usize {
+        let n = xyz.len();
+        let (ox, oi, on) =
+            (out.xyz.spare_capacity_mut(), out.intensity.spare_capacity_mut(), out.index.spare_capacity_mut());
+        let mut m = 0;
+        let mut i = 0;
+        while i + CROP_BLOCK <= n {
+            let block: &[[f32; 3]; CROP_BLOCK] = xyz[i..i + CROP_BLOCK].try_into().expect("a whole block");
+            // Plain compares, and-ed without short circuits (no branch a point).
+            let kept = block.iter().fold(0usize, |c, p| c + ((p[0] * p[0] + p[1] * p[1] < r2) & p[2].is_finite()) as usize);
+            if kept == CROP_BLOCK {
+                // m <= i, so the block's slots m..m + CROP_BLOCK lie within the spare capacity (n).
+                ox[m..m + CROP_BLOCK].iter_mut().zip(block).for_each(|(o, p)| _ = o.write(*p));
+                oi[m..m + CROP_BLOCK].iter_mut().zip(&intensity[i..i + CROP_BLOCK]).for_each(|(o, v)| _ = o.write(*v));
+                on[m..m + CROP_BLOCK].iter_mut().zip(i as u32..).for_each(|(o, j)| _ = o.write(j));
+                m += CROP_BLOCK;
+            } else if kept > 0 {
+                m = crop_points(block, &intensity[i..i + CROP_BLOCK], i, r2, (&mut *ox, &mut *oi, &mut *on), m);
+            }
+            i += CROP_BLOCK;
+        }
+        crop_points(&xyz[i..], &intensity[i..], i, r2, (ox, oi, on), m)
+    }
+}
+
+type CropSlots<'a> = (
+    &'a mut [std::mem::MaybeUninit<[f32; 3]>],
+    &'a mut [std::mem::MaybeUninit<f32>],
+    &'a mut [std::mem::MaybeUninit<u32>],
+);
+
+/// The kept points of `xyz` (numbered from `first`) into the slots from `m` on; returns the next
+/// free slot. Every point is written to the next free slot, which is taken only where the point is
+/// kept: no branch on the data.
+#[inline(always)]
+fn crop_points(
+    xyz: &[[f32; 3]],
+    intensity: &[f32],
+    first: usize,
+    r2: f32,
+    (ox, oi, on): CropSlots,
+    mut m: usize,
+) -> usize {
+    for (i, (p, &v)) in xyz.iter().zip(intensity).enumerate() {
+        ox[m].write(*p);
+        oi[m].write(v);
+        on[m].write((first + i) as u32);
+        m += (p[0] * p[0] + p[1] * p[1] < r2 && p[2].is_finite()) as usize;
+    }
+    m
 }
 
 /// A local map: points in the frame of its centre scan, the centre scan's own points first.
@@ -192,6 +241,35 @@ mod tests {
         let c = crop_xy(&xyz, &[0.1, 0.2, 0.3, 0.4, 0.5], 30.0);
         assert_eq!(c.index, vec![0, 2]);
         assert_eq!(c.intensity, vec![0.1, 0.3]);
+    }
+
+    #[test]
+    fn crop_by_blocks_equals_the_point_by_point_rule() {
+        // Runs kept and dropped whole, blocks cut across, and stray NaNs: every path of crop_into.
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let xyz: Vec<[f32; 3]> = (0..1003)
+            .map(|i| {
+                let r = if (i / 37) % 3 == 0 { 45.0 * next() } else { 29.0 * next() };
+                let z = if i % 211 == 5 { f32::NAN } else { next() };
+                [r, 0.3 * next(), z]
+            })
+            .collect();
+        let intensity: Vec<f32> = (0..xyz.len()).map(|i| i as f32).collect();
+        let c = crop_xy(&xyz, &intensity, 30.0);
+        let expect: Vec<u32> = (0..xyz.len() as u32)
+            .filter(|&i| {
+                let p = xyz[i as usize];
+                p[0] * p[0] + p[1] * p[1] < 900.0 && p[2].is_finite()
+            })
+            .collect();
+        assert!(expect.len() > 300 && expect.len() < 900, "{} kept", expect.len());
+        assert_eq!(c.index, expect);
+        assert!(c.index.iter().zip(&c.xyz).all(|(&i, p)| p == &xyz[i as usize]));
+        assert!(c.index.iter().zip(&c.intensity).all(|(&i, &v)| v == i as f32));
     }
 
     #[test]
