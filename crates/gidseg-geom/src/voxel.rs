@@ -241,10 +241,11 @@ widest! {
             last = k;
             let p = xyz[i];
             let v = [p[0] as f64, p[1] as f64, p[2] as f64, intensity.map_or(0.0, |int| int[i] as f64)];
+            let keep = keep_mask(new);
             for a in 0..4 {
-                acc[a] = if new { v[a] } else { acc[a] + v[a] };
+                acc[a] = restart(acc[a], keep) + v[a];
             }
-            count = if new { 1 } else { count + 1 };
+            count = (count & keep as u32) + 1;
             let r = runs - 1;
             run_key[r] = k;
             run_sum[r] = acc;
@@ -279,16 +280,16 @@ widest! {
             (&mut s.run_voxel[..runs], &mut s.voxel_sum[..runs], &mut s.voxel_key[..runs]);
         let (packed, wide) = (&s.packed[..], &s.wide[..]);
         for i in 0..runs {
-            // The run sums are read in key order, at random: fetch the one AHEAD runs on early
-            // (runs outgrow the L2 cache; without this the merge waits on memory at every run).
+            // The run sums and counts are read in key order, at random: fetch those AHEAD runs on
+            // early (runs outgrow the L2 cache; without this the merge waits on memory at every run).
             #[cfg(target_arch = "x86_64")]
             if narrow && i + PREFETCH_AHEAD < runs {
+                use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
                 let r = (packed[i + PREFETCH_AHEAD] & mask) as usize;
-                // SAFETY: a prefetch is only a hint (r < runs <= run_sum's length all the same).
+                // SAFETY: a prefetch is only a hint (r < runs <= the arrays' lengths all the same).
                 unsafe {
-                    std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-                        run_sum.as_ptr().add(r) as *const i8,
-                    )
+                    _mm_prefetch::<_MM_HINT_T0>(run_sum.as_ptr().add(r) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T0>(run_count.as_ptr().add(r) as *const i8);
                 };
             }
             let (k, r) = if narrow {
@@ -300,10 +301,11 @@ widest! {
             voxels += new as usize;
             last = k;
             let run = run_sum[r];
+            let keep = keep_mask(new);
             for a in 0..4 {
-                acc[a] = if new { run[a] } else { acc[a] + run[a] };
+                acc[a] = restart(acc[a], keep) + run[a];
             }
-            count = if new { run_count[r] } else { count + run_count[r] };
+            count = (count & keep as u32) + run_count[r];
             let v = voxels - 1;
             run_voxel[r] = v as u32;
             voxel_sum[v] = acc;
@@ -328,6 +330,28 @@ widest! {
         let point_voxel = s.point_run[..n].iter().map(|&r| s.run_voxel[r as usize]).collect();
         VoxelGrid { size, centroids, intensity, counts, point_voxel, cells, group_shift: b.shift }
     }
+}
+
+/// All ones where a running sum goes on, zero where it restarts (`new`), as a value the compiler
+/// cannot see is one of the two: it turns `if new { v } else { acc + v }`, and even a mask made from
+/// `new`, into a branch on `new`, which a scan's runs (two points long on average) mispredict at
+/// about every other point (vox01 -6 %).
+#[inline(always)]
+fn keep_mask(new: bool) -> u64 {
+    #[allow(unused_mut)]
+    let mut mask = (new as u64).wrapping_sub(1);
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    // SAFETY: an empty assembly block that reads and writes nothing but the register holding mask.
+    unsafe {
+        std::arch::asm!("/* {0} */", inout(reg) mask, options(pure, nomem, nostack, preserves_flags))
+    };
+    mask
+}
+
+/// A running sum kept (`keep` all ones) or restarted at +0.0 (`keep` zero), by a bit mask.
+#[inline(always)]
+fn restart(acc: f64, keep: u64) -> f64 {
+    f64::from_bits(acc.to_bits() & keep)
 }
 
 /// How many runs ahead the merge fetches run sums.
@@ -451,8 +475,9 @@ impl VoxelGrid {
                 self.intensity.get(v).map_or(0.0, |&x| x as f64 * n),
                 n,
             ];
+            let keep = keep_mask(new);
             for a in 0..5 {
-                acc[a] = if new { w[a] } else { acc[a] + w[a] };
+                acc[a] = restart(acc[a], keep) + w[a];
             }
             sums[coarse - 1] = acc;
             cells[coarse - 1] = cell;
