@@ -462,8 +462,8 @@ impl NeighborGrid {
         }
     }
 
-    /// Every point within squared distance `r2` of q, as packed (squared distance, index) keys in
-    /// `s.keys` (replaced), in no order; false (and nothing found) where the ball's rectangle spans
+    /// Every point within squared distance `r2` of q, as squared distances and indices in the first
+    /// `s.n` slots of `s.d` and `s.id`, in no order; false (and nothing found) where the ball's rectangle spans
     /// more than 64 columns. One straight pass over each run, filtered without branches (sixteen
     /// lanes and a compressing store with AVX-512, eight and a packing permutation with AVX2): for
     /// small radii this beats a bounded search, which keeps its best K sorted at every point it sees.
@@ -492,8 +492,7 @@ impl NeighborGrid {
             }
             len += filter(q, r2, run, out);
         });
-        s.keys.clear();
-        s.keys.extend(s.d[..len].iter().zip(&s.id[..len]).map(|(&d, &i)| pack(d, i)));
+        s.n = len;
         small
     }
 
@@ -519,10 +518,11 @@ fn clamp_cell(c: f32, top: f32) -> usize {
 /// Buffers of [`NeighborGrid::ball_keys`].
 #[derive(Default)]
 struct BallScratch {
+    /// The ball's points: `d[..n]`, `id[..n]`.
+    n: usize,
     d: Vec<f32>,
     id: Vec<u32>,
     keys: Vec<u64>,
-    trimmed: Vec<u64>,
     ranked: Vec<u64>,
 }
 
@@ -855,33 +855,37 @@ fn knn_rows_avx512(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Row
     knn_rows::<{ isa::AVX512 }>(g, q, k, r2, out)
 }
 
-/// The K (`top.len()`) smallest of the ball's keys (`s.keys`, all within squared distance `r2`),
-/// sorted, into `top`; returns how many (fewer where the ball holds fewer).
+/// The K (`top.len()`) nearest of the ball's points (`s.d`, `s.id`, all within squared distance
+/// `r2`), as sorted packed keys, into `top`; returns how many (fewer where the ball holds fewer).
 ///
 /// A ball holds about 40 points for K = 16. The points of a LiDAR scan lie on surfaces, so about
-/// 1.5 K of n lie within r2 * 1.5 K / n; where at least K do, the K nearest are among them, and only
-/// those are ranked. Ranking counts, for each key, the keys below it (keys are distinct: they hold
-/// the point index), eight keys a vector step and without data-dependent branches; a trimmed set
-/// that is still large, or one short of K (then the whole ball), takes select + sort instead.
+/// 1.5 K of n lie within r2 * 1.5 K / n; where at least K do (a vectorised count says), the K
+/// nearest are among them, and only those are packed into keys and ranked. Ranking counts, for
+/// each key, the keys below it (keys are distinct: they hold the point index), eight keys a vector
+/// step and without data-dependent branches; a trimmed set that is still large, or one short of K
+/// (then the whole ball), takes select + sort instead.
 #[inline(always)]
 fn nearest_keys<const ISA: u8>(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
-    let (n, k) = (s.keys.len(), top.len());
+    let (n, k) = (s.n, top.len());
+    let (d, id) = (&s.d[..n], &s.id[..n]);
+    let mut cut = f32::INFINITY;
     if n > k {
-        let cut = pack(r2 * (1.5 * k as f32 / n as f32), u32::MAX);
-        s.trimmed.clear();
-        s.trimmed.resize(n, 0);
-        let mut m = 0;
-        // Plain slices, so that each store does not reload the vectors' pointers and lengths.
-        let (keys, trimmed) = (&s.keys[..n], &mut s.trimmed[..n]);
-        for &key in keys {
-            trimmed[m] = key;
-            m += (key <= cut) as usize;
-        }
-        s.trimmed.truncate(m);
-        if m >= k {
-            std::mem::swap(&mut s.keys, &mut s.trimmed);
+        let c = r2 * (1.5 * k as f32 / n as f32);
+        if d.iter().map(|&x| (x <= c) as usize).sum::<usize>() >= k {
+            cut = c;
         }
     }
+    // key <= pack(cut, u32::MAX) is d <= cut: squared distances are non-negative, whose bits
+    // order as their values.
+    #[cfg(target_arch = "x86_64")]
+    if ISA == isa::AVX2 {
+        // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it.
+        unsafe { pack_within_avx2(d, id, cut, &mut s.keys) };
+    } else {
+        pack_within(d, id, cut, &mut s.keys);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    pack_within(d, id, cut, &mut s.keys);
     let keys = &mut s.keys;
     if keys.len() <= RANK_MAX {
         s.ranked.clear();
@@ -907,6 +911,63 @@ fn nearest_keys<const ISA: u8>(s: &mut BallScratch, r2: f32, top: &mut [u64]) ->
     keys.sort_unstable();
     top.copy_from_slice(keys);
     k
+}
+
+/// The packed keys of the points (`d`, `id`) with `d <= cut`, in order, into `keys` (replaced);
+/// without branches (a slot written at every point, taken where the point is kept).
+#[inline(always)]
+fn pack_within(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
+    keys.clear();
+    keys.resize(d.len(), 0);
+    let mut m = 0;
+    // Plain slices, so that each store does not reload the vector's pointer and length.
+    let out = &mut keys[..];
+    for (&x, &i) in d.iter().zip(id) {
+        out[m] = pack(x, i);
+        m += (x <= cut) as usize;
+    }
+    keys.truncate(m);
+}
+
+/// [`pack_within`] eight points a step: packed to the front by [`crate::simd::LEFT_PACK`] and
+/// interleaved into 64-bit keys (index low, distance high, as [`pack`] makes them).
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn pack_within_avx2(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
+    use std::arch::x86_64::*;
+    let n = d.len();
+    assert_eq!(id.len(), n);
+    keys.clear();
+    keys.reserve(n + 8);
+    let out = keys.spare_capacity_mut().as_mut_ptr() as *mut u64;
+    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let c = _mm256_set1_ps(cut);
+    let (mut m, mut j) = (0usize, 0usize);
+    while j < n {
+        let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - j).min(8) as i32), lane);
+        // SAFETY: the masked loads read lanes j..n only; the stores write eight keys from
+        // m <= j < n, within the n + 8 reserved.
+        unsafe {
+            let dv = _mm256_maskload_ps(d.as_ptr().add(j), lanes);
+            let iv = _mm256_maskload_epi32(id.as_ptr().add(j) as *const i32, lanes);
+            let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(dv, c), _mm256_castsi256_ps(lanes));
+            let bits = _mm256_movemask_ps(keep) as usize;
+            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            let dp = _mm256_castps_si256(_mm256_permutevar8x32_ps(dv, perm));
+            let ip = _mm256_permutevar8x32_epi32(iv, perm);
+            // Keys 0, 1 | 4, 5 and 2, 3 | 6, 7, then put in order across the halves.
+            let (lo, hi) = (_mm256_unpacklo_epi32(ip, dp), _mm256_unpackhi_epi32(ip, dp));
+            _mm256_storeu_si256(out.add(m) as *mut __m256i, _mm256_permute2x128_si256::<0x20>(lo, hi));
+            _mm256_storeu_si256(out.add(m + 4) as *mut __m256i, _mm256_permute2x128_si256::<0x31>(lo, hi));
+            m += bits.count_ones() as usize;
+        }
+        j += 8;
+    }
+    // SAFETY: the first m slots were written (each kept key at its rank among the kept ones).
+    unsafe { keys.set_len(m) };
 }
 
 /// Most keys [`rank_into`] takes: its work grows as the square of their number.
@@ -1105,21 +1166,27 @@ mod tests {
             let mut want = keys.clone();
             want.sort_unstable();
             want.truncate(16);
-            let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
+            let ball = || BallScratch {
+                n: keys.len(),
+                d: keys.iter().map(|&key| unpack(key).0).collect(),
+                id: keys.iter().map(|&key| unpack(key).1).collect(),
+                ..Default::default()
+            };
+            let mut s = ball();
             let mut top = vec![0u64; 16];
             let found = nearest_keys::<{ isa::BASELINE }>(&mut s, r2, &mut top);
             assert_eq!(found, want.len(), "n {n}");
             assert_eq!(&top[..found], &want[..], "n {n}");
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx512f") {
-                let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
+                let mut s = ball();
                 // SAFETY: the CPU has AVX-512F (checked just above).
                 let found = unsafe { nearest_keys_avx512(&mut s, r2, &mut top) };
                 assert_eq!(&top[..found], &want[..], "n {n}, AVX-512");
             }
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx2") {
-                let mut s = BallScratch { keys: keys.clone(), ..Default::default() };
+                let mut s = ball();
                 // SAFETY: the CPU has AVX2 (checked just above).
                 let found = unsafe { nearest_keys_avx2(&mut s, r2, &mut top) };
                 assert_eq!(&top[..found], &want[..], "n {n}, AVX2");
