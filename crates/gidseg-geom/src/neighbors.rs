@@ -421,11 +421,20 @@ impl NeighborGrid {
             return false;
         }
         let (iz0, iz1) = (self.coord(lo[2] - r, 2), self.coord(hi[2] + r, 2));
+        // The squared gaps to the rows along y, once (at most 64 of them, checked above).
+        let mut gap_y2 = [0f32; 64];
+        for (g, iy) in gap_y2.iter_mut().zip(iy0..=iy1) {
+            let (y0, y1) = self.extent(1, iy);
+            let gy = shape.gap(1, y0, y1, self.eps);
+            *g = gy * gy;
+        }
         for ix in ix0..=ix1 {
             let (x0, x1) = self.extent(0, ix);
-            for iy in iy0..=iy1 {
-                let (y0, y1) = self.extent(1, iy);
-                if shape.rect_d2(x0, x1, y0, y1, self.eps) <= r2 {
+            let gx = shape.gap(0, x0, x1, self.eps);
+            let gap_x2 = gx * gx;
+            for (&gy2, iy) in gap_y2.iter().zip(iy0..=iy1) {
+                // rect_d2's sum, term for term.
+                if gap_x2 + gy2 <= r2 {
                     let base = (ix * self.n[1] + iy) * self.n[2];
                     run(self.start[base + iz0] as usize, self.start[base + iz1 + 1] as usize);
                 }
@@ -624,8 +633,14 @@ trait Shape {
     fn center(&self) -> [f32; 3];
     /// Largest half-extent in x or y (0 for a point).
     fn half_xy(&self) -> f32;
+    /// Distance along `axis` (0: x, 1: y) to the interval a0..a1, less the slack `eps`, at least 0.
+    fn gap(&self, axis: usize, a0: f32, a1: f32, eps: f32) -> f32;
     /// Squared xy distance to the rectangle x0..x1 x y0..y1, less the slack `eps` an axis.
-    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32;
+    #[inline(always)]
+    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32 {
+        let (dx, dy) = (self.gap(0, x0, x1, eps), self.gap(1, y0, y1, eps));
+        dx * dx + dy * dy
+    }
     /// The z-range reachable within `dz`.
     fn z_range(&self, dz: f32) -> (f32, f32);
     /// Squared distance to a point.
@@ -644,11 +659,9 @@ impl Shape for Point {
         0.0
     }
     #[inline(always)]
-    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32 {
-        let q = self.0;
-        let dx = ((x0 - q[0]).max(q[0] - x1) - eps).max(0.0);
-        let dy = ((y0 - q[1]).max(q[1] - y1) - eps).max(0.0);
-        dx * dx + dy * dy
+    fn gap(&self, axis: usize, a0: f32, a1: f32, eps: f32) -> f32 {
+        let q = self.0[axis];
+        ((a0 - q).max(q - a1) - eps).max(0.0)
     }
     #[inline(always)]
     fn z_range(&self, dz: f32) -> (f32, f32) {
@@ -675,10 +688,8 @@ impl Shape for Cuboid {
         0.5 * (self.hi[0] - self.lo[0]).max(self.hi[1] - self.lo[1])
     }
     #[inline(always)]
-    fn rect_d2(&self, x0: f32, x1: f32, y0: f32, y1: f32, eps: f32) -> f32 {
-        let dx = ((x0 - self.hi[0]).max(self.lo[0] - x1) - eps).max(0.0);
-        let dy = ((y0 - self.hi[1]).max(self.lo[1] - y1) - eps).max(0.0);
-        dx * dx + dy * dy
+    fn gap(&self, axis: usize, a0: f32, a1: f32, eps: f32) -> f32 {
+        ((a0 - self.hi[axis]).max(self.lo[axis] - a1) - eps).max(0.0)
     }
     #[inline(always)]
     fn z_range(&self, dz: f32) -> (f32, f32) {
