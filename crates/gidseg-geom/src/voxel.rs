@@ -83,37 +83,45 @@ unsafe fn floor_i32(x: f32) -> i32 {
 }
 
 /// Axis-aligned bounds of points, `None` when a coordinate is not finite (then `first_bad` names it).
-/// Vectorisable: four points (twelve lanes) a step.
+/// Vectorisable: eight points (twenty-four lanes, three vectors of eight) a step; the finiteness
+/// test is one compare a lane, `|v| < inf` (false for NaN too).
 pub(crate) fn bounds(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+    bounds_widest(xyz)
+}
+
+widest! {
+    fn bounds_widest(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+    const W: usize = 24;
     let flat = xyz.as_flattened();
-    let mut lo = [f32::INFINITY; 12];
-    let mut hi = [f32::NEG_INFINITY; 12];
-    let mut finite = true;
-    let chunks = flat.chunks_exact(12);
+    let mut lo = [f32::INFINITY; W];
+    let mut hi = [f32::NEG_INFINITY; W];
+    let mut finite = [true; W];
+    let chunks = flat.chunks_exact(W);
     let rest = chunks.remainder();
     for c in chunks {
-        for j in 0..12 {
+        for j in 0..W {
             let v = c[j];
             lo[j] = if v < lo[j] { v } else { lo[j] };
             hi[j] = if v > hi[j] { v } else { hi[j] };
-            finite &= v.is_finite();
+            finite[j] &= v.abs() < f32::INFINITY;
         }
     }
     for (j, &v) in rest.iter().enumerate() {
         lo[j] = if v < lo[j] { v } else { lo[j] };
         hi[j] = if v > hi[j] { v } else { hi[j] };
-        finite &= v.is_finite();
+        finite[j] &= v.abs() < f32::INFINITY;
     }
-    if !finite {
+    if !finite.iter().all(|&f| f) {
         return None;
     }
     let mut l = [f32::INFINITY; 3];
     let mut h = [f32::NEG_INFINITY; 3];
-    for j in 0..12 {
+    for j in 0..W {
         l[j % 3] = l[j % 3].min(lo[j]);
         h[j % 3] = h[j % 3].max(hi[j]);
     }
     Some((l, h))
+    }
 }
 
 /// The first point with a non-finite coordinate, as an error.
@@ -692,6 +700,23 @@ mod tests {
         let g2 = VoxelGrid::new(&[[0.0; 3]; 5], None, 0.1).unwrap();
         assert_eq!(g2.majority(&[9, 2, 9, 2, 9]), vec![9]);
         assert_eq!(g2.majority(&[9, 2, 9, 2, IGNORE]), vec![2]);
+    }
+
+    #[test]
+    fn bounds_are_the_extremes_and_any_non_finite_coordinate_is_found() {
+        // 101 points: twelve whole steps of eight and a remainder; extremes on every axis, some in
+        // the remainder.
+        let mut pts: Vec<[f32; 3]> =
+            (0..101).map(|i| [(i % 7) as f32, -((i % 11) as f32), (i % 5) as f32 * 0.5]).collect();
+        pts[42] = [-3.0, 4.0, 9.0];
+        pts[100] = [8.0, -12.0, -1.0];
+        assert_eq!(bounds(&pts), Some(([-3.0, -12.0, -1.0], [8.0, 4.0, 9.0])));
+        for (i, bad) in [(13, f32::NAN), (57, f32::INFINITY), (99, f32::NEG_INFINITY)] {
+            let mut p = pts.clone();
+            p[i][i % 3] = bad;
+            assert_eq!(bounds(&p), None, "point {i}");
+            assert!(first_bad(&p).to_string().contains(&format!("point {i} ")), "point {i}");
+        }
     }
 
     #[test]
