@@ -54,6 +54,18 @@ const COARSE_CELL: f32 = 6.0;
 /// Longest side of a batch of consecutive queries, metres, and most queries a batch.
 const BATCH_EXTENT: f32 = 1.0;
 const BATCH_MAX: usize = 128;
+/// Queries a step of the batch forming's fast path.
+const BATCH_BLOCK: usize = 8;
+
+/// The bounding box of a block of queries, by pairwise min and max (three steps deep).
+#[inline(always)]
+fn block_box(q: &[[f32; 3]; BATCH_BLOCK]) -> ([f32; 3], [f32; 3]) {
+    let min = |a: [f32; 3], b: [f32; 3]| -> [f32; 3] { std::array::from_fn(|k| if a[k] < b[k] { a[k] } else { b[k] }) };
+    let max = |a: [f32; 3], b: [f32; 3]| -> [f32; 3] { std::array::from_fn(|k| if a[k] > b[k] { a[k] } else { b[k] }) };
+    let (l01, l23, l45, l67) = (min(q[0], q[1]), min(q[2], q[3]), min(q[4], q[5]), min(q[6], q[7]));
+    let (h01, h23, h45, h67) = (max(q[0], q[1]), max(q[2], q[3]), max(q[4], q[5]), max(q[6], q[7]));
+    (min(min(l01, l23), min(l45, l67)), max(max(h01, h23), max(h45, h67)))
+}
 
 /// The voxel points of a broadcast, indexed for nearest-point queries: per xy column of
 /// [`LIST_CELL`] metres, the points of the 3 x 3 columns around it, in one contiguous
@@ -228,6 +240,15 @@ impl Beyond {
     fn holds(&self, q: [f32; 3]) -> bool {
         let (dx, dy) = (q[0] - self.centre[0], q[1] - self.centre[1]);
         dx * dx + dy * dy > self.reach2
+    }
+
+    /// True where no point of the box lo..=hi is [`Beyond::holds`]'s: its farthest corner is not
+    /// (rounding is monotonic in each coordinate, so no point of the box is farther).
+    #[inline(always)]
+    fn holds_none(&self, lo: [f32; 3], hi: [f32; 3]) -> bool {
+        let dx = (lo[0] - self.centre[0]).abs().max((hi[0] - self.centre[0]).abs());
+        let dy = (lo[1] - self.centre[1]).abs().max((hi[1] - self.centre[1]).abs());
+        dx * dx + dy * dy <= self.reach2
     }
 
     /// Whether a nearest at squared distance `d2` among the list (`in_sector`: among q's sector
@@ -536,6 +557,20 @@ impl<'a> Batches<'a> {
                 (0.25 * dist2(queries[i], self.index.points[p as usize]).sqrt()).clamp(BATCH_EXTENT, 4.0 * BATCH_EXTENT)
             });
             let end = queries.len().min(i + BATCH_MAX);
+            // Whole blocks first: a block's box (a tree of min/max, not a chain) and one test
+            // stand for its queries' own tests where the batch takes all of them, which gives the
+            // same batch as query by query; the query-by-query loop finds where a batch ends.
+            while j + BATCH_BLOCK <= end {
+                let (bl, bh) = block_box(queries[j..j + BATCH_BLOCK].try_into().expect("a whole block"));
+                let l2: [f32; 3] = std::array::from_fn(|a| if bl[a] < lo[a] { bl[a] } else { lo[a] });
+                let h2: [f32; 3] = std::array::from_fn(|a| if bh[a] > hi[a] { bh[a] } else { hi[a] });
+                let wide = (h2[0] - l2[0] > ext) | (h2[1] - l2[1] > ext) | (h2[2] - l2[2] > ext);
+                if wide || !beyond.holds_none(l2, h2) {
+                    break;
+                }
+                (lo, hi) = (l2, h2);
+                j += BATCH_BLOCK;
+            }
             while j < end {
                 let q = queries[j];
                 // One branch a query: plain compares (no NaN rules: coordinates are finite) and
