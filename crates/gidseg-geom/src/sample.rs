@@ -78,14 +78,23 @@ pub fn sample_uniform(n: usize, n_v: usize, rng: &mut ChaCha8Rng) -> SampleIndic
         s.voxel = (0..n as u32).collect();
         s.voxel.shuffle(rng);
     } else if n_v * 2 <= n {
-        // Rejection against a bitset: under two draws a pick on average.
+        // Rejection against a bitset: under two draws a pick on average. The picks are then read
+        // off the bitset in increasing order, which is the order they are sorted into below (so
+        // that sort finds them sorted already).
         let mut taken = vec![0u64; n.div_ceil(64)];
-        while s.voxel.len() < n_v {
+        let mut picked = 0;
+        while picked < n_v {
             let i = rng.random_range(0..n as u32);
             let (w, b) = (i as usize / 64, 1u64 << (i % 64));
-            if taken[w] & b == 0 {
-                taken[w] |= b;
-                s.voxel.push(i);
+            picked += (taken[w] & b == 0) as usize;
+            taken[w] |= b;
+        }
+        s.voxel.reserve(n_v);
+        for (w, &word) in taken.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                s.voxel.push((w * 64) as u32 + bits.trailing_zeros());
+                bits &= bits - 1;
             }
         }
     } else {
