@@ -82,45 +82,41 @@ unsafe fn floor_i32(x: f32) -> i32 {
     t - ((t as f32) > x) as i32
 }
 
-/// Axis-aligned bounds of points, `None` when a coordinate is not finite (then `first_bad` names it).
-/// Vectorisable: eight points (twenty-four lanes, three vectors of eight) a step; the finiteness
-/// test is one compare a lane, `|v| < inf` (false for NaN too).
-pub(crate) fn bounds(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
-    bounds_widest(xyz)
-}
-
 widest! {
-    fn bounds_widest(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
-    const W: usize = 24;
-    let flat = xyz.as_flattened();
-    let mut lo = [f32::INFINITY; W];
-    let mut hi = [f32::NEG_INFINITY; W];
-    let mut finite = [true; W];
-    let chunks = flat.chunks_exact(W);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for j in 0..W {
-            let v = c[j];
+    /// Axis-aligned bounds of points, `None` when a coordinate is not finite (then `first_bad` names
+    /// it). Vectorisable: eight points (twenty-four lanes, three vectors of eight) a step; the
+    /// finiteness test is one compare a lane, `|v| < inf` (false for NaN too).
+    pub(crate) fn bounds(xyz: &[[f32; 3]]) -> Option<([f32; 3], [f32; 3])> {
+        const W: usize = 24;
+        let flat = xyz.as_flattened();
+        let mut lo = [f32::INFINITY; W];
+        let mut hi = [f32::NEG_INFINITY; W];
+        let mut finite = [true; W];
+        let chunks = flat.chunks_exact(W);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for j in 0..W {
+                let v = c[j];
+                lo[j] = if v < lo[j] { v } else { lo[j] };
+                hi[j] = if v > hi[j] { v } else { hi[j] };
+                finite[j] &= v.abs() < f32::INFINITY;
+            }
+        }
+        for (j, &v) in rest.iter().enumerate() {
             lo[j] = if v < lo[j] { v } else { lo[j] };
             hi[j] = if v > hi[j] { v } else { hi[j] };
             finite[j] &= v.abs() < f32::INFINITY;
         }
-    }
-    for (j, &v) in rest.iter().enumerate() {
-        lo[j] = if v < lo[j] { v } else { lo[j] };
-        hi[j] = if v > hi[j] { v } else { hi[j] };
-        finite[j] &= v.abs() < f32::INFINITY;
-    }
-    if !finite.iter().all(|&f| f) {
-        return None;
-    }
-    let mut l = [f32::INFINITY; 3];
-    let mut h = [f32::NEG_INFINITY; 3];
-    for j in 0..W {
-        l[j % 3] = l[j % 3].min(lo[j]);
-        h[j % 3] = h[j % 3].max(hi[j]);
-    }
-    Some((l, h))
+        if !finite.iter().all(|&f| f) {
+            return None;
+        }
+        let mut l = [f32::INFINITY; 3];
+        let mut h = [f32::NEG_INFINITY; 3];
+        for j in 0..W {
+            l[j % 3] = l[j % 3].min(lo[j]);
+            h[j % 3] = h[j % 3].max(hi[j]);
+        }
+        Some((l, h))
     }
 }
 
