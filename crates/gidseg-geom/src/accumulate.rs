@@ -53,8 +53,7 @@ widest! {
         let mut i = 0;
         while i + CROP_BLOCK <= n {
             let block: &[[f32; 3]; CROP_BLOCK] = xyz[i..i + CROP_BLOCK].try_into().expect("a whole block");
-            // Plain compares, and-ed without short circuits (no branch a point).
-            let kept = block.iter().fold(0usize, |c, p| c + ((p[0] * p[0] + p[1] * p[1] < r2) & p[2].is_finite()) as usize);
+            let kept = block.iter().fold(0usize, |c, p| c + in_crop(p, r2) as usize);
             if kept == CROP_BLOCK {
                 // m <= i, so the block's slots m..m + CROP_BLOCK lie within the spare capacity (n).
                 ox[m..m + CROP_BLOCK].iter_mut().zip(block).for_each(|(o, p)| _ = o.write(*p));
@@ -92,9 +91,16 @@ fn crop_points(
         ox[m].write(*p);
         oi[m].write(v);
         on[m].write((first + i) as u32);
-        m += (p[0] * p[0] + p[1] * p[1] < r2 && p[2].is_finite()) as usize;
+        m += in_crop(p, r2) as usize;
     }
     m
+}
+
+/// The crop's rule, `x^2 + y^2 < r2` and a finite z: plain compares and-ed without short circuits
+/// (no branch a point).
+#[inline(always)]
+fn in_crop(p: &[f32; 3], r2: f32) -> bool {
+    (p[0] * p[0] + p[1] * p[1] < r2) & p[2].is_finite()
 }
 
 /// A local map: points in the frame of its centre scan, the centre scan's own points first.

@@ -57,14 +57,31 @@ const BATCH_MAX: usize = 128;
 /// Queries a step of the batch forming's fast path.
 const BATCH_BLOCK: usize = 8;
 
+/// Per-axis minimum and maximum of two points, by plain compares (no NaN rules: coordinates are
+/// finite), which compile to one vector min or max.
+#[inline(always)]
+fn lower(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    std::array::from_fn(|k| if a[k] < b[k] { a[k] } else { b[k] })
+}
+
+#[inline(always)]
+fn upper(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    std::array::from_fn(|k| if a[k] > b[k] { a[k] } else { b[k] })
+}
+
+/// Whether the box lo..=hi is longer than `ext` along any axis (the tests or-ed without short
+/// circuits).
+#[inline(always)]
+fn wider_than(lo: [f32; 3], hi: [f32; 3], ext: f32) -> bool {
+    (hi[0] - lo[0] > ext) | (hi[1] - lo[1] > ext) | (hi[2] - lo[2] > ext)
+}
+
 /// The bounding box of a block of queries, by pairwise min and max (three steps deep).
 #[inline(always)]
 fn block_box(q: &[[f32; 3]; BATCH_BLOCK]) -> ([f32; 3], [f32; 3]) {
-    let min = |a: [f32; 3], b: [f32; 3]| -> [f32; 3] { std::array::from_fn(|k| if a[k] < b[k] { a[k] } else { b[k] }) };
-    let max = |a: [f32; 3], b: [f32; 3]| -> [f32; 3] { std::array::from_fn(|k| if a[k] > b[k] { a[k] } else { b[k] }) };
-    let (l01, l23, l45, l67) = (min(q[0], q[1]), min(q[2], q[3]), min(q[4], q[5]), min(q[6], q[7]));
-    let (h01, h23, h45, h67) = (max(q[0], q[1]), max(q[2], q[3]), max(q[4], q[5]), max(q[6], q[7]));
-    (min(min(l01, l23), min(l45, l67)), max(max(h01, h23), max(h45, h67)))
+    let (l01, l23, l45, l67) = (lower(q[0], q[1]), lower(q[2], q[3]), lower(q[4], q[5]), lower(q[6], q[7]));
+    let (h01, h23, h45, h67) = (upper(q[0], q[1]), upper(q[2], q[3]), upper(q[4], q[5]), upper(q[6], q[7]));
+    (lower(lower(l01, l23), lower(l45, l67)), upper(upper(h01, h23), upper(h45, h67)))
 }
 
 /// The voxel points of a broadcast, indexed for nearest-point queries: per xy column of
@@ -562,10 +579,8 @@ impl<'a> Batches<'a> {
             // same batch as query by query; the query-by-query loop finds where a batch ends.
             while j + BATCH_BLOCK <= end {
                 let (bl, bh) = block_box(queries[j..j + BATCH_BLOCK].try_into().expect("a whole block"));
-                let l2: [f32; 3] = std::array::from_fn(|a| if bl[a] < lo[a] { bl[a] } else { lo[a] });
-                let h2: [f32; 3] = std::array::from_fn(|a| if bh[a] > hi[a] { bh[a] } else { hi[a] });
-                let wide = (h2[0] - l2[0] > ext) | (h2[1] - l2[1] > ext) | (h2[2] - l2[2] > ext);
-                if wide || !beyond.holds_none(l2, h2) {
+                let (l2, h2) = (lower(bl, lo), upper(bh, hi));
+                if wider_than(l2, h2, ext) || !beyond.holds_none(l2, h2) {
                     break;
                 }
                 (lo, hi) = (l2, h2);
@@ -573,12 +588,9 @@ impl<'a> Batches<'a> {
             }
             while j < end {
                 let q = queries[j];
-                // One branch a query: plain compares (no NaN rules: coordinates are finite) and
-                // the stop conditions or-ed without short circuits.
-                let l2: [f32; 3] = std::array::from_fn(|a| if q[a] < lo[a] { q[a] } else { lo[a] });
-                let h2: [f32; 3] = std::array::from_fn(|a| if q[a] > hi[a] { q[a] } else { hi[a] });
-                let wide = (h2[0] - l2[0] > ext) | (h2[1] - l2[1] > ext) | (h2[2] - l2[2] > ext);
-                if wide | beyond.holds(q) {
+                // One branch a query: the stop conditions or-ed without short circuits.
+                let (l2, h2) = (lower(q, lo), upper(q, hi));
+                if wider_than(l2, h2, ext) | beyond.holds(q) {
                     break;
                 }
                 (lo, hi) = (l2, h2);
