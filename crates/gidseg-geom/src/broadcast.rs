@@ -767,15 +767,14 @@ unsafe fn compact_avx2(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, c
         // m <= j, so within the capacity n + 8.
         unsafe {
             let keep = _mm256_cmp_ps::<_CMP_LE_OQ>(_mm256_loadu_ps(d.as_ptr().add(j)), reach);
-            let bits = _mm256_movemask_ps(keep) as usize;
-            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            let (perm, kept) = crate::simd::left_pack(keep);
             for (src, dst) in [(lx, px), (ly, py), (lz, pz)] {
                 let v = _mm256_loadu_ps(src.as_ptr().add(j));
                 _mm256_storeu_ps(dst.add(m), _mm256_permutevar8x32_ps(v, perm));
             }
             let id = _mm256_loadu_si256(lid.as_ptr().add(j) as *const __m256i);
             _mm256_storeu_si256(pid.add(m) as *mut __m256i, _mm256_permutevar8x32_epi32(id, perm));
-            m += bits.count_ones() as usize;
+            m += kept;
         }
         j += 8;
     }

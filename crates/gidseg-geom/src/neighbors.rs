@@ -565,10 +565,9 @@ unsafe fn filter_avx2(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_ou
     let n = xs.len();
     assert!(ys.len() == n && zs.len() == n && ids.len() == n && d_out.len() >= n + 8 && i_out.len() >= n + 8);
     let (qx, qy, qz, rr) = (_mm256_set1_ps(q[0]), _mm256_set1_ps(q[1]), _mm256_set1_ps(q[2]), _mm256_set1_ps(r2));
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let (mut m, mut j) = (0usize, 0usize);
     while j < n {
-        let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - j).min(8) as i32), lane);
+        let lanes = crate::simd::first_lanes(n - j);
         // SAFETY: the masked loads read lanes j..n only; the stores write eight lanes from
         // m <= j < n, within out's n + 8 slots.
         unsafe {
@@ -577,12 +576,11 @@ unsafe fn filter_avx2(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_ou
             let dz = _mm256_sub_ps(qz, _mm256_maskload_ps(zs.as_ptr().add(j), lanes));
             let d = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy)), _mm256_mul_ps(dz, dz));
             let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(d, rr), _mm256_castsi256_ps(lanes));
-            let bits = _mm256_movemask_ps(keep) as usize;
-            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            let (perm, kept) = crate::simd::left_pack(keep);
             _mm256_storeu_ps(d_out.as_mut_ptr().add(m), _mm256_permutevar8x32_ps(d, perm));
             let id = _mm256_maskload_epi32(ids.as_ptr().add(j) as *const i32, lanes);
             _mm256_storeu_si256(i_out.as_mut_ptr().add(m) as *mut __m256i, _mm256_permutevar8x32_epi32(id, perm));
-            m += bits.count_ones() as usize;
+            m += kept;
         }
         j += 8;
     }
@@ -954,26 +952,24 @@ unsafe fn pack_within_avx2(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>)
     keys.clear();
     keys.reserve(n + 8);
     let out = keys.spare_capacity_mut().as_mut_ptr() as *mut u64;
-    let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     let c = _mm256_set1_ps(cut);
     let (mut m, mut j) = (0usize, 0usize);
     while j < n {
-        let lanes = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - j).min(8) as i32), lane);
+        let lanes = crate::simd::first_lanes(n - j);
         // SAFETY: the masked loads read lanes j..n only; the stores write eight keys from
         // m <= j < n, within the n + 8 reserved.
         unsafe {
             let dv = _mm256_maskload_ps(d.as_ptr().add(j), lanes);
             let iv = _mm256_maskload_epi32(id.as_ptr().add(j) as *const i32, lanes);
             let keep = _mm256_and_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(dv, c), _mm256_castsi256_ps(lanes));
-            let bits = _mm256_movemask_ps(keep) as usize;
-            let perm = _mm256_load_si256(crate::simd::LEFT_PACK.0[bits].as_ptr() as *const __m256i);
+            let (perm, kept) = crate::simd::left_pack(keep);
             let dp = _mm256_castps_si256(_mm256_permutevar8x32_ps(dv, perm));
             let ip = _mm256_permutevar8x32_epi32(iv, perm);
             // Keys 0, 1 | 4, 5 and 2, 3 | 6, 7, then put in order across the halves.
             let (lo, hi) = (_mm256_unpacklo_epi32(ip, dp), _mm256_unpackhi_epi32(ip, dp));
             _mm256_storeu_si256(out.add(m) as *mut __m256i, _mm256_permute2x128_si256::<0x20>(lo, hi));
             _mm256_storeu_si256(out.add(m + 4) as *mut __m256i, _mm256_permute2x128_si256::<0x31>(lo, hi));
-            m += bits.count_ones() as usize;
+            m += kept;
         }
         j += 8;
     }

@@ -73,6 +73,29 @@ pub(crate) static LEFT_PACK: LeftPack = {
     LeftPack(t)
 };
 
+/// The permutation that packs the lanes set in `keep` (a compare's result) to the front, in order,
+/// and how many are set: the step every AVX2 compaction takes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) fn left_pack(keep: std::arch::x86_64::__m256) -> (std::arch::x86_64::__m256i, usize) {
+    use std::arch::x86_64::*;
+    let bits = _mm256_movemask_ps(keep) as usize;
+    // SAFETY: the table's rows are eight u32 each, 32-byte aligned (LeftPack's repr).
+    let perm = unsafe { _mm256_load_si256(LEFT_PACK.0[bits].as_ptr() as *const __m256i) };
+    (perm, bits.count_ones() as usize)
+}
+
+/// The first `rest.min(8)` lanes set (all ones), the others clear: the mask of a loop's last,
+/// partial step of eight.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(crate) fn first_lanes(rest: usize) -> std::arch::x86_64::__m256i {
+    use std::arch::x86_64::*;
+    _mm256_cmpgt_epi32(_mm256_set1_epi32(rest.min(8) as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+}
+
 /// The instruction set a copy of a kernel is compiled for, as its const generic argument
 /// (`fn kernel<const ISA: u8>`), so that it calls the intrinsics of that set and no other.
 pub(crate) mod isa {
