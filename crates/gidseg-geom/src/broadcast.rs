@@ -394,8 +394,8 @@ impl VoxelIndex {
                     unsafe { run_avx512(&mut b, q, o) };
                     return;
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2 (checked just above).
+                if crate::simd::avx2() {
+                    // SAFETY: the CPU has AVX2 and POPCNT (checked just above).
                     unsafe { run_avx2(&mut b, q, o) };
                     return;
                 }
@@ -446,7 +446,7 @@ fn run_avx512(b: &mut Batches, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
 
 /// [`Batches::run`] compiled for AVX2 (eight queries a vector step).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 fn run_avx2(b: &mut Batches, queries: &[[f32; 3]], out: &mut [(u32, f32)]) {
     b.run::<8>(queries, out)
 }
@@ -753,7 +753,7 @@ unsafe fn set_lens(m: usize, (cx, cy, cz, cid): Dest) {
 /// # Safety
 /// The CPU must have AVX2; the slices of `src` must be at least as long as `d`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 unsafe fn compact_avx2(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid): Dest) {
     use std::arch::x86_64::*;
     let n = d.len();

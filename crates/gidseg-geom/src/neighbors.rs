@@ -559,7 +559,7 @@ fn filter(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f
 /// # Safety
 /// The CPU must have AVX2; `out`'s slices must be at least eight longer than the run.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 unsafe fn filter_avx2(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f32], &mut [u32])) -> usize {
     use std::arch::x86_64::*;
     let n = xs.len();
@@ -839,8 +839,8 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
                     unsafe { knn_rows_avx512(grid, rows, k, r2, (idx, d2, valid)) };
                     return;
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2 (checked just above).
+                if crate::simd::avx2() {
+                    // SAFETY: the CPU has AVX2 and POPCNT (checked just above).
                     unsafe { knn_rows_avx2(grid, rows, k, r2, (idx, d2, valid)) };
                     return;
                 }
@@ -852,7 +852,7 @@ pub fn radius_knn(grid: &NeighborGrid, queries: &[[f32; 3]], k: usize, radius: f
 
 /// [`knn_rows`] compiled for AVX2 (same results: no fused multiply-add).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 fn knn_rows_avx2(g: &NeighborGrid, q: &[[f32; 3]], k: usize, r2: f32, out: Rows) {
     knn_rows::<{ isa::AVX2 }>(g, q, k, r2, out)
 }
@@ -944,7 +944,7 @@ fn pack_within(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
 /// # Safety
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 unsafe fn pack_within_avx2(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
     use std::arch::x86_64::*;
     let n = d.len();
@@ -1039,7 +1039,7 @@ unsafe fn rank_into_avx512(keys: &[u64], ranked: &mut [u64]) {
 /// # Safety
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 unsafe fn rank_into_avx2(keys: &[u64], ranked: &mut [u64]) {
     use std::arch::x86_64::*;
     debug_assert!(keys.iter().all(|&k| k >> 63 == 0));
@@ -1192,9 +1192,9 @@ mod tests {
                 assert_eq!(&top[..found], &want[..], "n {n}, AVX-512");
             }
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if crate::simd::avx2() {
                 let mut s = ball();
-                // SAFETY: the CPU has AVX2 (checked just above).
+                // SAFETY: the CPU has AVX2 and POPCNT (checked just above).
                 let found = unsafe { nearest_keys_avx2(&mut s, r2, &mut top) };
                 assert_eq!(&top[..found], &want[..], "n {n}, AVX2");
             }
@@ -1208,7 +1208,7 @@ mod tests {
     }
 
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,popcnt")]
     fn nearest_keys_avx2(s: &mut BallScratch, r2: f32, top: &mut [u64]) -> usize {
         nearest_keys::<{ isa::AVX2 }>(s, r2, top)
     }

@@ -72,8 +72,8 @@ impl PointIdentity {
 fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
+        if crate::simd::avx2() {
+            // SAFETY: the CPU has AVX2 and POPCNT (checked just above).
             unsafe { rows_avx2(gammas, k, d2, out) };
             return;
         }
@@ -82,7 +82,7 @@ fn rows(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 fn rows_avx2(gammas: &[f32], k: usize, d2: &[f32], out: &mut [MaybeUninit<f32>]) {
     rows_kernel(gammas, k, d2, out)
 }

@@ -30,7 +30,7 @@ macro_rules! widest {
                 fn avx512($($arg: $ty),*) -> $ret {
                     body($($arg),*)
                 }
-                #[target_feature(enable = "avx2")]
+                #[target_feature(enable = "avx2,popcnt")]
                 fn avx2($($arg: $ty),*) -> $ret {
                     body($($arg),*)
                 }
@@ -38,14 +38,25 @@ macro_rules! widest {
                     // SAFETY: the CPU has AVX-512F (checked just above).
                     return unsafe { avx512($($arg),*) };
                 }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU has AVX2 (checked just above).
+                if crate::simd::avx2() {
+                    // SAFETY: the CPU has AVX2 and POPCNT (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
             }
             body($($arg),*)
         }
     };
+}
+
+/// Whether the CPU runs the AVX2 copies of the kernels: AVX2 and POPCNT. The copies are compiled
+/// with both, because a compaction counts its kept lanes on every step and `count_ones` without
+/// POPCNT (the release build's baseline has none) is a chain of five multiplies and shifts (10 %
+/// of the neighbour search's samples in perf). Every AVX2 CPU has POPCNT; it is tested all the
+/// same, being a feature of its own.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub(crate) fn avx2() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
 }
 
 /// For each AVX2 comparison mask of eight lanes, the permutation that packs the kept lanes to the
@@ -76,7 +87,7 @@ pub(crate) static LEFT_PACK: LeftPack = {
 /// The permutation that packs the lanes set in `keep` (a compare's result) to the front, in order,
 /// and how many are set: the step every AVX2 compaction takes.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 #[inline]
 pub(crate) fn left_pack(keep: std::arch::x86_64::__m256) -> (std::arch::x86_64::__m256i, usize) {
     use std::arch::x86_64::*;
@@ -89,7 +100,7 @@ pub(crate) fn left_pack(keep: std::arch::x86_64::__m256) -> (std::arch::x86_64::
 /// The first `rest.min(8)` lanes set (all ones), the others clear: the mask of a loop's last,
 /// partial step of eight.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 #[inline]
 pub(crate) fn first_lanes(rest: usize) -> std::arch::x86_64::__m256i {
     use std::arch::x86_64::*;
