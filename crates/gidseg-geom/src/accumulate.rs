@@ -252,11 +252,7 @@ mod tests {
     #[test]
     fn crop_by_blocks_equals_the_point_by_point_rule() {
         // Runs kept and dropped whole, blocks cut across, and stray NaNs: every path of crop_into.
-        let mut state = 7u64;
-        let mut next = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = crate::testing::uniform(7);
         let xyz: Vec<[f32; 3]> = (0..1003)
             .map(|i| {
                 let r = if (i / 37) % 3 == 0 { 45.0 * next() } else { 29.0 * next() };

@@ -523,7 +523,7 @@ impl<'a> Batches<'a> {
                 unsafe { compact_avx512(&self.tmp[..n], u * u, src, dst) };
                 return;
             } else if L == 8 {
-                // SAFETY: L = 8 only in [`run_avx2`]'s code, on a CPU with AVX2.
+                // SAFETY: L = 8 only in [`run_avx2`]'s code, on a CPU with AVX2 and POPCNT.
                 unsafe { compact_avx2(&self.tmp[..n], u * u, src, dst) };
                 return;
             }
@@ -751,7 +751,7 @@ unsafe fn set_lens(m: usize, (cx, cy, cz, cid): Dest) {
 /// [`crate::simd::LEFT_PACK`]) and all eight stored, the next step overwriting the ones not kept.
 ///
 /// # Safety
-/// The CPU must have AVX2; the slices of `src` must be at least as long as `d`.
+/// The CPU must have AVX2 and POPCNT; the slices of `src` must be at least as long as `d`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,popcnt")]
 unsafe fn compact_avx2(d: &[f32], u2: f32, (lx, ly, lz, lid): Candidates, (cx, cy, cz, cid): Dest) {

@@ -494,8 +494,8 @@ impl NeighborGrid {
                 len += unsafe { filter_avx512(q, r2, run, out) };
                 return;
             } else if ISA == isa::AVX2 {
-                // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it; out
-                // has eight slots beyond the run's length.
+                // SAFETY: ISA is AVX2 only in callers compiled for AVX2 and POPCNT on a CPU that has
+                // both; out has eight slots beyond the run's length.
                 len += unsafe { filter_avx2(q, r2, run, out) };
                 return;
             }
@@ -557,7 +557,7 @@ fn filter(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f
 /// not inherit its caller's target features, so the plain filter ran on SSE there.
 ///
 /// # Safety
-/// The CPU must have AVX2; `out`'s slices must be at least eight longer than the run.
+/// The CPU must have AVX2 and POPCNT; `out`'s slices must be at least eight longer than the run.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,popcnt")]
 unsafe fn filter_avx2(q: [f32; 3], r2: f32, (xs, ys, zs, ids): Run, (d_out, i_out): (&mut [f32], &mut [u32])) -> usize {
@@ -888,7 +888,7 @@ fn nearest_keys<const ISA: u8>(s: &mut BallScratch, r2: f32, top: &mut [u64]) ->
     // order as their values.
     #[cfg(target_arch = "x86_64")]
     if ISA == isa::AVX2 {
-        // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it.
+        // SAFETY: ISA is AVX2 only in callers compiled for AVX2 and POPCNT on a CPU that has both.
         unsafe { pack_within_avx2(d, id, cut, &mut s.keys) };
     } else {
         pack_within(d, id, cut, &mut s.keys);
@@ -904,7 +904,7 @@ fn nearest_keys<const ISA: u8>(s: &mut BallScratch, r2: f32, top: &mut [u64]) ->
             // SAFETY: ISA is AVX512 only in callers compiled for AVX-512F on a CPU that has it.
             unsafe { rank_into_avx512(keys, &mut s.ranked) };
         } else if ISA == isa::AVX2 {
-            // SAFETY: ISA is AVX2 only in callers compiled for AVX2 on a CPU that has it.
+            // SAFETY: ISA is AVX2 only in callers compiled for AVX2 and POPCNT on a CPU that has both.
             unsafe { rank_into_avx2(keys, &mut s.ranked) };
         } else {
             rank_into(keys, &mut s.ranked);
@@ -942,7 +942,7 @@ fn pack_within(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
 /// interleaved into 64-bit keys (index low, distance high, as [`pack`] makes them).
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// The CPU must have AVX2 and POPCNT.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,popcnt")]
 unsafe fn pack_within_avx2(d: &[f32], id: &[u32], cut: f32, keys: &mut Vec<u64>) {
@@ -1037,7 +1037,7 @@ unsafe fn rank_into_avx512(keys: &[u64], ranked: &mut [u64]) {
 /// distance, is 0.
 ///
 /// # Safety
-/// The CPU must have AVX2.
+/// The CPU must have AVX2 and POPCNT.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,popcnt")]
 unsafe fn rank_into_avx2(keys: &[u64], ranked: &mut [u64]) {
