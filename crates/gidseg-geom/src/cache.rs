@@ -36,59 +36,23 @@
 //! current rayon pool; a unit whose source is unreadable or corrupt is reported and skipped, and
 //! its old entry is dropped from the manifest.
 
-use crate::accumulate::{Tile, accumulate_scans, tile_submaps};
 use crate::config::{CACHE_FORMAT_VERSION, Config};
 use crate::error::{Error, Result};
-use crate::prepare::{LocalMap, PreparedScan, prepare};
-use crate::sparse::{read_sparse_file, write_sparse_file};
-use gidseg_io::kitti::Sequence;
+use crate::prepare::{PreparedScan, prepare_unit};
+use crate::sparse::write_sparse_file;
+use crate::units::{Dataset, Unit, UnitKind, schema_for};
+use gidseg_io::LabelSchema;
 use gidseg_io::schema::IGNORE;
-use gidseg_io::{LabelSchema, PointCloud, Transform};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex;
 use std::time::{Duration, Instant, UNIX_EPOCH};
 
 pub const MANIFEST: &str = "manifest.json";
-
-/// The datasets `gidseg preprocess` reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Dataset {
-    /// `ROOT/sequences/NN/velodyne/*.bin` with labels, poses and calibration.
-    SemanticKitti,
-    /// `ROOT/*.txt` clouds with `*.labels` beside them.
-    Semantic3d,
-    /// `ROOT/*.las`, `*.laz` (labels: the classification).
-    Las,
-    /// `ROOT/*.ply` (labels: a label vertex property).
-    Ply,
-}
-
-impl Dataset {
-    pub fn name(&self) -> &'static str {
-        match self {
-            Dataset::SemanticKitti => "semantic-kitti",
-            Dataset::Semantic3d => "semantic3d",
-            Dataset::Las => "las",
-            Dataset::Ply => "ply",
-        }
-    }
-
-    /// File extensions of a pose-less dataset's clouds.
-    fn extensions(&self) -> &'static [&'static str] {
-        match self {
-            Dataset::SemanticKitti => &[],
-            Dataset::Semantic3d => &["txt"],
-            Dataset::Las => &["las", "laz"],
-            Dataset::Ply => &["ply"],
-        }
-    }
-}
 
 /// Size and modification time of a source file: what "changed" means for the cache.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -143,47 +107,6 @@ impl Manifest {
     }
 }
 
-/// One unit of work: a scan with its window, or a pose-less cloud file (cut into tiles).
-#[derive(Debug, Clone)]
-pub struct Unit {
-    /// `SEQ/SCAN` or the file's stem.
-    pub id: String,
-    /// Every file the unit's entries are made from.
-    pub sources: Vec<PathBuf>,
-    kind: UnitKind,
-}
-
-#[derive(Debug, Clone)]
-enum UnitKind {
-    Scan {
-        seq: Sequence,
-        names: Arc<Vec<String>>,
-        t: usize,
-        to_world: Option<Arc<Vec<Transform>>>,
-    },
-    File {
-        path: PathBuf,
-        labels: Option<PathBuf>,
-    },
-    /// A scan file outside a sequence layout: no poses, so no accumulation.
-    LoneScan {
-        path: PathBuf,
-        labels: Option<PathBuf>,
-    },
-}
-
-/// The sparse label file a user made for a scan or file, in `labels_dir` (same layout).
-fn user_sparse_path(cfg: &Config, dataset: Dataset, id: &str) -> Option<PathBuf> {
-    let dir = cfg.sparse.labels_dir.as_ref()?;
-    Some(match dataset {
-        Dataset::SemanticKitti => {
-            let (seq, scan) = id.split_once('/').unwrap_or(("", id));
-            Sequence::new(dir, seq).label_path(scan)
-        }
-        _ => dir.join(format!("{id}.label")),
-    })
-}
-
 /// Where the sampled sparse annotation of a scan or file is exported (`sparse.export`).
 fn export_path(dataset: Dataset, id: &str) -> String {
     match dataset {
@@ -193,188 +116,6 @@ fn export_path(dataset: Dataset, id: &str) -> String {
         }
         _ => format!("sparse/{id}.label"),
     }
-}
-
-/// The units of a dataset under `root` (`sequences` selects SemanticKITTI sequences; all when
-/// `None`), in a stable order.
-pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<Unit>> {
-    let mut units = Vec::new();
-    if dataset == Dataset::SemanticKitti {
-        let ids: Vec<String> = match sequences {
-            Some(s) => s.to_vec(),
-            None => gidseg_io::kitti::sequence_ids(root, "velodyne")?,
-        };
-        for id in ids {
-            let seq = Sequence::new(root, &id);
-            let names = Arc::new(seq.scan_names()?);
-            let w = cfg.accumulate.window;
-            let to_world = if w > 0 && names.len() > 1 { Some(Arc::new(seq.scan_to_world()?)) } else { None };
-            for t in 0..names.len() {
-                let range = crate::accumulate::window(t, w, names.len());
-                let mut sources = Vec::new();
-                for k in range.clone() {
-                    sources.push(seq.scan_path(&names[k]));
-                    let lp = seq.label_path(&names[k]);
-                    if lp.exists() {
-                        sources.push(lp);
-                    }
-                    if let Some(sp) = user_sparse_path(cfg, dataset, &format!("{id}/{}", names[k])) {
-                        sources.push(sp);
-                    }
-                }
-                if range.len() > 1 {
-                    sources.push(seq.poses_path());
-                    sources.push(seq.calib_path());
-                }
-                units.push(Unit {
-                    id: format!("{id}/{}", names[t]),
-                    sources,
-                    kind: UnitKind::Scan { seq: seq.clone(), names: names.clone(), t, to_world: to_world.clone() },
-                });
-            }
-        }
-    } else {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(root)
-            .map_err(|e| gidseg_io::Error::io(root, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                let ext = p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
-                p.is_file() && dataset.extensions().contains(&ext.as_str())
-            })
-            .collect();
-        files.sort();
-        for path in files {
-            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-            let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());
-            let mut sources = vec![path.clone()];
-            sources.extend(labels.iter().cloned());
-            if let Some(sp) = user_sparse_path(cfg, dataset, &stem) {
-                sources.push(sp);
-            }
-            units.push(Unit { id: stem, sources, kind: UnitKind::File { path, labels } });
-        }
-    }
-    Ok(units)
-}
-
-impl Unit {
-    /// The unit's source cloud file (a scan or a pose-less cloud).
-    pub fn cloud_path(&self) -> PathBuf {
-        match &self.kind {
-            UnitKind::Scan { seq, names, t, .. } => seq.scan_path(&names[*t]),
-            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => path.clone(),
-        }
-    }
-
-    /// The SemanticKITTI sequence and scan name of a scan unit inside a sequence layout.
-    pub fn sequence_scan(&self) -> Option<(&Sequence, &str)> {
-        match &self.kind {
-            UnitKind::Scan { seq, names, t, .. } => Some((seq, names[*t].as_str())),
-            _ => None,
-        }
-    }
-}
-
-/// `DIR/sequences/NN/velodyne` -> (DIR, NN): the scan folder of a SemanticKITTI layout.
-fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
-    let seq_dir = dir.parent()?;
-    let sequences = seq_dir.parent()?;
-    let seq = seq_dir.file_name()?.to_string_lossy().into_owned();
-    (dir.file_name()? == "velodyne" && sequences.file_name()? == "sequences")
-        .then(|| (sequences.parent().unwrap_or(Path::new("")).to_path_buf(), seq))
-}
-
-/// The dataset kind a cloud file belongs to, by its format; `None` for label files and unknown ones.
-fn dataset_of(path: &Path) -> Option<Dataset> {
-    match gidseg_io::Format::detect(path).ok()? {
-        gidseg_io::Format::RawBin { .. } => Some(Dataset::SemanticKitti),
-        gidseg_io::Format::Semantic3dTxt => Some(Dataset::Semantic3d),
-        gidseg_io::Format::Las { .. } => Some(Dataset::Las),
-        gidseg_io::Format::Ply => Some(Dataset::Ply),
-        _ => None,
-    }
-}
-
-/// The units of whatever a user points prediction at: a dataset root (`sequences/NN/...`, limited
-/// to `sequences` when given), a sequence's `velodyne` folder, one scan of a sequence (accumulated
-/// with its neighbours as `cfg` says), a lone scan file, a LAS / LAZ / PLY / Semantic3D file, or a
-/// folder of such files. Each with the dataset kind it is read as.
-pub fn units_for_input(path: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<(Dataset, Unit)>> {
-    let kitti = |root: &Path, seqs: Option<&[String]>| -> Result<Vec<(Dataset, Unit)>> {
-        Ok(discover(Dataset::SemanticKitti, root, seqs, cfg)?
-            .into_iter()
-            .map(|u| (Dataset::SemanticKitti, u))
-            .collect())
-    };
-    if path.is_dir() {
-        if path.join("sequences").is_dir() {
-            return kitti(path, sequences);
-        }
-        if let Some((root, seq)) = kitti_layout(path) {
-            return kitti(&root, Some(&[seq]));
-        }
-        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-            .map_err(|e| gidseg_io::Error::io(path, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && dataset_of(p).is_some())
-            .collect();
-        files.sort();
-        if files.is_empty() {
-            return Err(Error::input(path, format!("no point-cloud files here ({})", gidseg_io::Format::SUPPORTED)));
-        }
-        return files.iter().map(|f| single_file_unit(f, cfg)).collect();
-    }
-    if !path.exists() {
-        return Err(gidseg_io::Error::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)).into());
-    }
-    single_file_unit(path, cfg).map(|u| vec![u])
-}
-
-/// The unit of one cloud file (see [`units_for_input`]).
-fn single_file_unit(path: &Path, cfg: &Config) -> Result<(Dataset, Unit)> {
-    let dataset = dataset_of(path).ok_or_else(|| {
-        Error::input(path, format!("not a point-cloud file to predict (supported: {})", gidseg_io::Format::SUPPORTED))
-    })?;
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    if dataset == Dataset::SemanticKitti {
-        if let Some((root, seq)) = path.parent().and_then(kitti_layout) {
-            let id = format!("{seq}/{stem}");
-            let unit = discover(Dataset::SemanticKitti, &root, Some(&[seq]), cfg)?
-                .into_iter()
-                .find(|u| u.id == id)
-                .ok_or_else(|| Error::input(path, "scan not found in its sequence"))?;
-            return Ok((dataset, unit));
-        }
-        let labels = path.parent().and_then(|d| d.parent()).map(|d| d.join("labels").join(format!("{stem}.label")));
-        let labels = labels.filter(|p| p.exists());
-        let mut sources = vec![path.to_path_buf()];
-        sources.extend(labels.iter().cloned());
-        return Ok((
-            dataset,
-            Unit { id: stem, sources, kind: UnitKind::LoneScan { path: path.to_path_buf(), labels } },
-        ));
-    }
-    let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());
-    let mut sources = vec![path.to_path_buf()];
-    sources.extend(labels.iter().cloned());
-    Ok((dataset, Unit { id: stem, sources, kind: UnitKind::File { path: path.to_path_buf(), labels } }))
-}
-
-/// The label schema of a run: the config's, else the paper's six classes for SemanticKITTI, else
-/// the format's own.
-pub fn schema_for(dataset: Dataset, cfg: &Config, units: &[Unit]) -> Result<LabelSchema> {
-    let name = match (&cfg.labels.schema, dataset) {
-        (Some(s), _) => s.clone(),
-        (None, Dataset::SemanticKitti) => "semantic-kitti-6".to_string(),
-        (None, _) => match units.iter().find_map(|u| match &u.kind {
-            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => Some(path.clone()),
-            _ => None,
-        }) {
-            Some(p) => gidseg_io::Format::detect(&p)?.default_schema().to_string(),
-            None => "semantic-kitti".to_string(),
-        },
-    };
-    Ok(LabelSchema::load(&name)?)
 }
 
 /// One unit's result.
@@ -592,184 +333,6 @@ pub fn run(
     Ok(s)
 }
 
-/// Maps a scan's raw labels to classes (errors name `label_path`) and picks its annotation: the
-/// user's sparse file where configured, else the seeded ratio sample.
-fn classes_and_sparse(
-    raw: Option<&[u32]>,
-    n: usize,
-    label_path: &Path,
-    schema: &LabelSchema,
-    cfg: &Config,
-    dataset: Dataset,
-    id: &str,
-) -> Result<(Vec<u16>, Vec<u16>)> {
-    let classes = match raw {
-        Some(raw) => schema.map_labels(label_path, raw)?,
-        None => vec![IGNORE; n],
-    };
-    let sparse = match user_sparse_path(cfg, dataset, id) {
-        Some(p) => read_sparse_file(&p, n, schema)?,
-        None if raw.is_some() => crate::prepare::sparse_annotation(&classes, cfg, id),
-        None => vec![IGNORE; n],
-    };
-    Ok((classes, sparse))
-}
-
-/// One prepared part of a unit: a scan's local map, or one sub-map tile of a file.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PreparedPart {
-    pub scan: PreparedScan,
-    /// Tiles only: each tile point's index in the unit's cloud.
-    pub point_index: Option<Vec<u32>>,
-    /// Where the part's origin lies in the source's frame (zero for scans, the tile's xy centre).
-    pub offset: [f64; 3],
-    /// Points the part was made from (the whole local map for a scan, the tile's for a tile).
-    pub points: usize,
-    /// Tiles only: the tile's points in the tile's frame (a scan part's own points are its unit's
-    /// cloud, see [`PreparedUnit::own_xyz`]).
-    pub tile_xyz: Option<Vec<[f32; 3]>>,
-}
-
-/// A unit made ready for the network: its parts and the cloud its points came from.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PreparedUnit {
-    /// The centre scan (for a scan unit) or the whole file (for a file unit), raw labels included
-    /// where the source has them.
-    pub cloud: PointCloud,
-    /// Points read in all (every scan of the local map, or the file).
-    pub points_read: usize,
-    pub parts: Vec<PreparedPart>,
-    /// The centre scan's (or file's) raw labels and sparse annotation, for `sparse.export`.
-    pub annotation: Option<(Vec<u32>, Vec<u16>)>,
-}
-
-impl PreparedUnit {
-    /// The points of `part` in the part's frame, those prediction labels one by one: the centre
-    /// scan's for a scan, the tile's for a tile.
-    pub fn own_xyz<'a>(&'a self, part: &'a PreparedPart) -> &'a [[f32; 3]] {
-        part.tile_xyz.as_deref().unwrap_or(&self.cloud.xyz)
-    }
-}
-
-/// A pose-less unit's cloud with its labels (from `labels` where given) or none (`with_labels`
-/// false), checked for consistency, its non-finite points counted in a warning.
-fn read_unit_cloud(path: &Path, labels: Option<&PathBuf>, with_labels: bool) -> Result<PointCloud> {
-    let mut cloud = gidseg_io::read_cloud(path)?;
-    match (labels, with_labels) {
-        (Some(lp), true) => cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?),
-        (_, false) => cloud.labels = None,
-        (None, true) => {}
-    }
-    cloud.check_consistent().map_err(|m| Error::input(path, m))?;
-    let dropped = cloud.count_non_finite();
-    if dropped > 0 {
-        tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
-    }
-    Ok(cloud)
-}
-
-/// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
-/// ignores whatever labels the sources hold (prediction of data labelled in another schema).
-pub fn prepare_unit(
-    unit: &Unit,
-    dataset: Dataset,
-    cfg: &Config,
-    schema: &LabelSchema,
-    with_labels: bool,
-) -> Result<PreparedUnit> {
-    match &unit.kind {
-        UnitKind::Scan { seq, names, t, to_world } => {
-            let mut map =
-                accumulate_scans(seq, names, *t, cfg.accumulate.window, to_world.as_ref().map(|v| v.as_slice()))?;
-            if !with_labels {
-                map.cloud.labels = None;
-            }
-            // Classes and annotations scan by scan (each scan's annotation is its own, seeded by its name).
-            let (mut classes, mut sparse) = (Vec::with_capacity(map.cloud.len()), Vec::with_capacity(map.cloud.len()));
-            let mut annotation = None;
-            let mut at = 0;
-            for (name, &n) in map.scans.iter().zip(&map.scan_points) {
-                let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
-                let scan_id = format!("{}/{name}", seq.id);
-                let (c, s) = classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id)?;
-                if at == 0 {
-                    annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
-                }
-                classes.extend(c);
-                sparse.extend(s);
-                at += n;
-            }
-            let labelled = map.cloud.labels.is_some();
-            let local = LocalMap {
-                cloud: &map.cloud,
-                classes: labelled.then_some(&classes[..]),
-                sparse: labelled.then_some(&sparse[..]),
-                center_points: map.center_points,
-            };
-            let scan = prepare(&local, cfg, &unit.id)?;
-            let points_read = map.cloud.len();
-            let mut cloud = map.cloud;
-            cloud.xyz.truncate(map.center_points);
-            cloud.intensity.truncate(map.center_points);
-            if let Some(l) = &mut cloud.labels {
-                l.truncate(map.center_points);
-            }
-            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: points_read, tile_xyz: None };
-            Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
-        }
-        UnitKind::LoneScan { path, labels } => {
-            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
-            let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) =
-                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
-            let labelled = cloud.labels.is_some();
-            let local = LocalMap {
-                cloud: &cloud,
-                classes: labelled.then_some(&classes[..]),
-                sparse: labelled.then_some(&sparse[..]),
-                center_points: cloud.len(),
-            };
-            let scan = prepare(&local, cfg, &unit.id)?;
-            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse));
-            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: cloud.len(), tile_xyz: None };
-            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
-        }
-        UnitKind::File { path, labels } => {
-            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
-            let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) =
-                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
-            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
-            // Tiles are no crop: every point of a tile is kept.
-            let mut tile_cfg = cfg.clone();
-            tile_cfg.accumulate.crop_radius = f32::INFINITY;
-            let labelled = cloud.labels.is_some();
-            let mut parts = Vec::new();
-            for tile in tile_submaps(&cloud.xyz, cfg.accumulate.submap) {
-                let (sub, offset) = tile_cloud(&cloud, &tile, cfg.accumulate.submap);
-                let pick = |v: &[u16]| -> Vec<u16> { tile.points.iter().map(|&i| v[i as usize]).collect() };
-                let (c, s) = (pick(&classes), pick(&sparse));
-                let local = LocalMap {
-                    cloud: &sub,
-                    classes: labelled.then_some(&c[..]),
-                    sparse: labelled.then_some(&s[..]),
-                    center_points: sub.len(),
-                };
-                let name = format!("{}/{}", unit.id, tile.id());
-                let scan = prepare(&local, &tile_cfg, &name)?;
-                parts.push(PreparedPart {
-                    scan,
-                    point_index: Some(tile.points),
-                    offset,
-                    points: sub.len(),
-                    tile_xyz: Some(sub.xyz),
-                });
-            }
-            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts, annotation })
-        }
-    }
-}
-
 /// Makes a unit's entries.
 fn process(
     unit: &Unit,
@@ -816,25 +379,6 @@ fn process(
         rec.files.push(rel);
     }
     Ok(rec)
-}
-
-/// A tile's points moved by minus its xy centre, and where the tile's origin lies in the file's
-/// frame (the cloud's own origin plus that centre).
-fn tile_cloud(cloud: &PointCloud, tile: &Tile, size: [f32; 3]) -> (PointCloud, [f64; 3]) {
-    let c = tile.center(size);
-    let sub = PointCloud {
-        xyz: tile
-            .points
-            .iter()
-            .map(|&i| {
-                let p = cloud.xyz[i as usize];
-                [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
-            })
-            .collect(),
-        intensity: tile.points.iter().map(|&i| cloud.intensity[i as usize]).collect(),
-        ..Default::default()
-    };
-    (sub, std::array::from_fn(|a| cloud.origin[a] + c[a] as f64))
 }
 
 fn bytes<T: Copy>(v: &[T]) -> Vec<u8> {

@@ -3,8 +3,9 @@
 //! One scan's way (paper sections III-A and IV-A): [`accumulate`] scans t-w..t+w into scan t's frame
 //! and crop to 30 m -> [`VoxelGrid`] at 0.1 m (dense) and 0.2 m (global) -> [`radius_knn`]: K = 16
 //! dense neighbours within R = 0.5 m of every global voxel point -> [`PointIdentity`] features
-//! `[M, J*K]` -> [`sparse`] training targets. [`prepare`] does these steps for one local map, the
-//! [`cache`] stores the result per scan (or sub-map tile), [`sample`] draws N_v = 4096 of its voxel
+//! `[M, J*K]` -> [`sparse`] training targets. [`units`] finds the scans and files of a dataset or
+//! an input, [`prepare`] does these steps for one unit's local maps, the [`cache`] stores the
+//! result per scan (or sub-map tile), [`sample`] draws N_v = 4096 of its voxel
 //! points a network sample (or tiles a map for prediction), and [`broadcast`] labels every raw point
 //! from predicted voxel points afterwards. [`config::Config`] holds every setting; [`bench`] times
 //! the steps against the Python yardstick. No deep-learning dependency.
@@ -24,6 +25,7 @@ pub mod prepare;
 pub mod radix;
 pub mod sample;
 pub mod sparse;
+pub mod units;
 pub mod voxel;
 
 #[cfg(test)]

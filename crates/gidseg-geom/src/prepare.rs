@@ -1,17 +1,24 @@
 //! One scan's network inputs: its global voxel cloud with the dense-neighbour descriptors, dense
 //! and sparse voxel labels, and the raw-point -> voxel map. This is what a cache entry holds and
-//! what training and prediction read, computed the same way for both.
+//! what training and prediction read, computed the same way for both: [`prepare_unit`] reads a
+//! unit's sources (a scan with its window, or a pose-less file cut into sub-map tiles) and
+//! [`prepare`] makes each local map's inputs.
 
+use crate::accumulate::{Tile, accumulate_scans, tile_submaps};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::neighbors::{NeighborGrid, radius_knn};
 use crate::pim::PointIdentity;
+use crate::sparse::read_sparse_file;
 use crate::sparse::{point_ranks, sample_sparse, voxel_targets};
+use crate::units::{Dataset, Unit, UnitKind, user_sparse_path};
 use crate::voxel::VoxelGrid;
+use gidseg_io::LabelSchema;
 use gidseg_io::PointCloud;
 use gidseg_io::schema::IGNORE;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
 
 /// Marks a raw point that lies outside the crop (it has no voxel).
 pub const NO_VOXEL: u32 = u32::MAX;
@@ -147,6 +154,203 @@ pub fn sparse_annotation(classes: &[u16], cfg: &Config, scan: &str) -> Vec<u16> 
     }
     let ranks = point_ranks(classes.len(), &mut annotation_rng(cfg.seed, scan));
     sample_sparse(classes, &ranks, cfg.sparse.ratio)
+}
+
+/// Maps a scan's raw labels to classes (errors name `label_path`) and picks its annotation: the
+/// user's sparse file where configured, else the seeded ratio sample.
+fn classes_and_sparse(
+    raw: Option<&[u32]>,
+    n: usize,
+    label_path: &Path,
+    schema: &LabelSchema,
+    cfg: &Config,
+    dataset: Dataset,
+    id: &str,
+) -> Result<(Vec<u16>, Vec<u16>)> {
+    let classes = match raw {
+        Some(raw) => schema.map_labels(label_path, raw)?,
+        None => vec![IGNORE; n],
+    };
+    let sparse = match user_sparse_path(cfg, dataset, id) {
+        Some(p) => read_sparse_file(&p, n, schema)?,
+        None if raw.is_some() => crate::prepare::sparse_annotation(&classes, cfg, id),
+        None => vec![IGNORE; n],
+    };
+    Ok((classes, sparse))
+}
+
+/// One prepared part of a unit: a scan's local map, or one sub-map tile of a file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedPart {
+    pub scan: PreparedScan,
+    /// Tiles only: each tile point's index in the unit's cloud.
+    pub point_index: Option<Vec<u32>>,
+    /// Where the part's origin lies in the source's frame (zero for scans, the tile's xy centre).
+    pub offset: [f64; 3],
+    /// Points the part was made from (the whole local map for a scan, the tile's for a tile).
+    pub points: usize,
+    /// Tiles only: the tile's points in the tile's frame (a scan part's own points are its unit's
+    /// cloud, see [`PreparedUnit::own_xyz`]).
+    pub tile_xyz: Option<Vec<[f32; 3]>>,
+}
+
+/// A unit made ready for the network: its parts and the cloud its points came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedUnit {
+    /// The centre scan (for a scan unit) or the whole file (for a file unit), raw labels included
+    /// where the source has them.
+    pub cloud: PointCloud,
+    /// Points read in all (every scan of the local map, or the file).
+    pub points_read: usize,
+    pub parts: Vec<PreparedPart>,
+    /// The centre scan's (or file's) raw labels and sparse annotation, for `sparse.export`.
+    pub annotation: Option<(Vec<u32>, Vec<u16>)>,
+}
+
+impl PreparedUnit {
+    /// The points of `part` in the part's frame, those prediction labels one by one: the centre
+    /// scan's for a scan, the tile's for a tile.
+    pub fn own_xyz<'a>(&'a self, part: &'a PreparedPart) -> &'a [[f32; 3]] {
+        part.tile_xyz.as_deref().unwrap_or(&self.cloud.xyz)
+    }
+}
+
+/// A pose-less unit's cloud with its labels (from `labels` where given) or none (`with_labels`
+/// false), checked for consistency, its non-finite points counted in a warning.
+fn read_unit_cloud(path: &Path, labels: Option<&PathBuf>, with_labels: bool) -> Result<PointCloud> {
+    let mut cloud = gidseg_io::read_cloud(path)?;
+    match (labels, with_labels) {
+        (Some(lp), true) => cloud.labels = Some(gidseg_io::read_labels(lp, cloud.len())?),
+        (_, false) => cloud.labels = None,
+        (None, true) => {}
+    }
+    cloud.check_consistent().map_err(|m| Error::input(path, m))?;
+    let dropped = cloud.count_non_finite();
+    if dropped > 0 {
+        tracing::warn!("{}: {dropped} points with non-finite coordinates left out", path.display());
+    }
+    Ok(cloud)
+}
+
+/// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
+/// ignores whatever labels the sources hold (prediction of data labelled in another schema).
+pub fn prepare_unit(
+    unit: &Unit,
+    dataset: Dataset,
+    cfg: &Config,
+    schema: &LabelSchema,
+    with_labels: bool,
+) -> Result<PreparedUnit> {
+    match &unit.kind {
+        UnitKind::Scan { seq, names, t, to_world } => {
+            let mut map =
+                accumulate_scans(seq, names, *t, cfg.accumulate.window, to_world.as_ref().map(|v| v.as_slice()))?;
+            if !with_labels {
+                map.cloud.labels = None;
+            }
+            // Classes and annotations scan by scan (each scan's annotation is its own, seeded by its name).
+            let (mut classes, mut sparse) = (Vec::with_capacity(map.cloud.len()), Vec::with_capacity(map.cloud.len()));
+            let mut annotation = None;
+            let mut at = 0;
+            for (name, &n) in map.scans.iter().zip(&map.scan_points) {
+                let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
+                let scan_id = format!("{}/{name}", seq.id);
+                let (c, s) = classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id)?;
+                if at == 0 {
+                    annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
+                }
+                classes.extend(c);
+                sparse.extend(s);
+                at += n;
+            }
+            let labelled = map.cloud.labels.is_some();
+            let local = LocalMap {
+                cloud: &map.cloud,
+                classes: labelled.then_some(&classes[..]),
+                sparse: labelled.then_some(&sparse[..]),
+                center_points: map.center_points,
+            };
+            let scan = prepare(&local, cfg, &unit.id)?;
+            let points_read = map.cloud.len();
+            let mut cloud = map.cloud;
+            cloud.xyz.truncate(map.center_points);
+            cloud.intensity.truncate(map.center_points);
+            if let Some(l) = &mut cloud.labels {
+                l.truncate(map.center_points);
+            }
+            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: points_read, tile_xyz: None };
+            Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
+        }
+        UnitKind::LoneScan { path, labels } => {
+            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
+            let label_path = labels.clone().unwrap_or_else(|| path.clone());
+            let (classes, sparse) =
+                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let labelled = cloud.labels.is_some();
+            let local = LocalMap {
+                cloud: &cloud,
+                classes: labelled.then_some(&classes[..]),
+                sparse: labelled.then_some(&sparse[..]),
+                center_points: cloud.len(),
+            };
+            let scan = prepare(&local, cfg, &unit.id)?;
+            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse));
+            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: cloud.len(), tile_xyz: None };
+            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
+        }
+        UnitKind::File { path, labels } => {
+            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
+            let label_path = labels.clone().unwrap_or_else(|| path.clone());
+            let (classes, sparse) =
+                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
+            // Tiles are no crop: every point of a tile is kept.
+            let mut tile_cfg = cfg.clone();
+            tile_cfg.accumulate.crop_radius = f32::INFINITY;
+            let labelled = cloud.labels.is_some();
+            let mut parts = Vec::new();
+            for tile in tile_submaps(&cloud.xyz, cfg.accumulate.submap) {
+                let (sub, offset) = tile_cloud(&cloud, &tile, cfg.accumulate.submap);
+                let pick = |v: &[u16]| -> Vec<u16> { tile.points.iter().map(|&i| v[i as usize]).collect() };
+                let (c, s) = (pick(&classes), pick(&sparse));
+                let local = LocalMap {
+                    cloud: &sub,
+                    classes: labelled.then_some(&c[..]),
+                    sparse: labelled.then_some(&s[..]),
+                    center_points: sub.len(),
+                };
+                let name = format!("{}/{}", unit.id, tile.id());
+                let scan = prepare(&local, &tile_cfg, &name)?;
+                parts.push(PreparedPart {
+                    scan,
+                    point_index: Some(tile.points),
+                    offset,
+                    points: sub.len(),
+                    tile_xyz: Some(sub.xyz),
+                });
+            }
+            Ok(PreparedUnit { points_read: cloud.len(), cloud, parts, annotation })
+        }
+    }
+}
+
+/// A tile's points moved by minus its xy centre, and where the tile's origin lies in the file's
+/// frame (the cloud's own origin plus that centre).
+fn tile_cloud(cloud: &PointCloud, tile: &Tile, size: [f32; 3]) -> (PointCloud, [f64; 3]) {
+    let c = tile.center(size);
+    let sub = PointCloud {
+        xyz: tile
+            .points
+            .iter()
+            .map(|&i| {
+                let p = cloud.xyz[i as usize];
+                [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
+            })
+            .collect(),
+        intensity: tile.points.iter().map(|&i| cloud.intensity[i as usize]).collect(),
+        ..Default::default()
+    };
+    (sub, std::array::from_fn(|a| cloud.origin[a] + c[a] as f64))
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
 //! The dataset cache's skip / redo / resume rules on a small made-up SemanticKITTI dataset.
 
-use gidseg_geom::cache::{self, Dataset, Entry, Manifest, Outcome, Summary};
+use gidseg_geom::cache::{self, Entry, Manifest, Outcome, Summary};
 use gidseg_geom::config::Config;
+use gidseg_geom::units::{self, Dataset};
 use gidseg_io::kitti::{self, Calibration, Sequence};
 use gidseg_io::{PointCloud, Transform};
 use std::path::Path;
@@ -43,7 +44,7 @@ fn write_dataset(root: &Path) -> Sequence {
 }
 
 fn run(root: &Path, out: &Path, cfg: &Config) -> Summary {
-    let units = cache::discover(Dataset::SemanticKitti, root, None, cfg).unwrap();
+    let units = units::discover(Dataset::SemanticKitti, root, None, cfg).unwrap();
     cache::run(&units, Dataset::SemanticKitti, cfg, out, &|_| {}).unwrap()
 }
 
@@ -88,7 +89,7 @@ fn a_rerun_skips_what_is_current_and_redoes_what_changed() {
     kitti::write_scan(&seq.scan_path("000001"), &c).unwrap();
     kitti::write_label_file(&seq.label_path("000001"), c.labels.as_ref().unwrap()).unwrap();
     let mut reports = std::sync::Mutex::new(Vec::new());
-    let units = cache::discover(Dataset::SemanticKitti, &root, None, &other).unwrap();
+    let units = units::discover(Dataset::SemanticKitti, &root, None, &other).unwrap();
     let s =
         cache::run(&units, Dataset::SemanticKitti, &other, &out, &|r| reports.lock().unwrap().push(r.clone())).unwrap();
     assert_eq!((s.done, s.skipped), (1, 2));

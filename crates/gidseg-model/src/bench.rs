@@ -2,9 +2,9 @@
 //! given batch size, with the process's peak resident memory, on one prepared scan.
 
 use crate::dataset::{ScanData, gather_sample, to_input};
+use crate::infer::build_network;
 use crate::run::RunConfig;
 use crate::step::Trainer;
-use crate::train::build_network;
 use candle_core::Device;
 use gidseg_geom::sample::sample_uniform;
 use rand::SeedableRng;
@@ -62,7 +62,7 @@ pub fn bench_network(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.train.seed);
     let samples: Vec<_> = (0..batch)
         .map(|_| {
-            let idx = crate::train::voxel_order(sample_uniform(scan.len(), n_v, &mut rng).voxel);
+            let idx = crate::infer::voxel_order(sample_uniform(scan.len(), n_v, &mut rng).voxel);
             gather_sample(scan, &idx, &cfg.model, None)
         })
         .collect();

@@ -1,7 +1,7 @@
 //! Prediction: a checkpoint's network over prepared scans, voxel classes broadcast to every raw point.
 //!
 //! Per unit (a scan with its local map, or a pose-less file cut into tiles) the preprocessing is
-//! the training's ([`gidseg_geom::cache::prepare_unit`] with the checkpoint's config). With
+//! the training's ([`gidseg_geom::prepare::prepare_unit`] with the checkpoint's config). With
 //! [`Coverage::Full`] a tiling of samples covers every global voxel (votes summed over the samples
 //! that hold a voxel); with [`Coverage::Single`] one sample of N_v voxels is predicted, the paper's
 //! protocol. Then every raw point takes the class of its nearest predicted voxel point
@@ -11,15 +11,17 @@
 //! unlabelled (`"ignore"`, written as raw id 0). Points with a non-finite coordinate stay unlabelled.
 
 use crate::checkpoint::{self, CheckpointInfo};
+use crate::error::ModelError;
+use crate::infer::{network_from, predict_voxels_in_passes, sample_logits, voxel_order};
 use crate::model::Network;
 use crate::params::Params;
 use crate::run::RunConfig;
-use crate::train::{TrainError, network_from, predict_voxels_in_passes, sample_logits, voxel_order};
 use candle_core::Device;
 use gidseg_geom::broadcast::VoxelIndex;
-use gidseg_geom::cache::{Dataset, Unit, prepare_unit};
 use gidseg_geom::prepare::PreparedScan;
+use gidseg_geom::prepare::prepare_unit;
 use gidseg_geom::sample::sample_uniform;
+use gidseg_geom::units::{Dataset, Unit};
 use gidseg_io::schema::IGNORE;
 use gidseg_io::{LabelSchema, PointCloud};
 use rand::SeedableRng;
@@ -80,17 +82,17 @@ pub struct Predictor {
 impl Predictor {
     /// Loads a checkpoint. `schema` overrides the label schema (by name or file), which otherwise is
     /// the config's, or the paper's six SemanticKITTI classes; its classes must be the checkpoint's.
-    pub fn load(path: &Path, schema: Option<&str>, device: &Device) -> Result<Predictor, TrainError> {
+    pub fn load(path: &Path, schema: Option<&str>, device: &Device) -> Result<Predictor, ModelError> {
         let (tensors, info) = checkpoint::load(path, device)?;
         let config = RunConfig::from_json(&info.config)
-            .map_err(|m| TrainError::Config(format!("{}: stored config: {m}", path.display())))?;
+            .map_err(|m| ModelError::Config(format!("{}: stored config: {m}", path.display())))?;
         let name = schema
             .map(str::to_string)
             .or_else(|| config.preprocess.labels.schema.clone())
             .unwrap_or_else(|| guess_schema(&info.class_names));
         let schema = LabelSchema::load(&name)?;
         if schema.class_names() != info.class_names {
-            return Err(TrainError::Config(format!(
+            return Err(ModelError::Config(format!(
                 "{}: the checkpoint's classes ({}) are not those of schema {} ({}); pass the training schema with --schema",
                 path.display(),
                 info.class_names.join(", "),
@@ -149,7 +151,7 @@ impl Predictor {
         dataset: Dataset,
         coverage: Coverage,
         seed: u64,
-    ) -> Result<UnitPrediction, TrainError> {
+    ) -> Result<UnitPrediction, ModelError> {
         let cfg = &self.config.preprocess;
         let t0 = Instant::now();
         let prepared = prepare_unit(unit, dataset, cfg, &self.schema, false)?;

@@ -7,14 +7,15 @@
 
 use crate::checkpoint::{self, CheckpointInfo};
 use crate::config::ModelConfig;
-use crate::dataset::{Augment, ScanData, gather_sample, to_input};
+use crate::dataset::{Augment, ScanData, gather_sample};
+use crate::error::ModelError;
+use crate::infer::{build_network, model_weights, predict_voxels, voxel_order};
 use crate::model::Network;
 use crate::optim::AdamConfig;
-use crate::params::Params;
 use crate::step::{StepLosses, Trainer};
-use candle_core::{DType, Device, Tensor};
+use candle_core::Device;
 use gidseg_eval::{ConfusionMatrix, Metrics};
-use gidseg_geom::sample::{sample_uniform, tile_cover};
+use gidseg_geom::sample::sample_uniform;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -143,94 +144,6 @@ pub struct TrainSummary {
     pub seconds: f64,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum TrainError {
-    #[error(transparent)]
-    Candle(#[from] candle_core::Error),
-    #[error(transparent)]
-    Checkpoint(#[from] checkpoint::CheckpointError),
-    #[error(transparent)]
-    Io(#[from] gidseg_io::Error),
-    #[error(transparent)]
-    Geom(#[from] gidseg_geom::Error),
-    #[error("{0}")]
-    Config(String),
-}
-
-/// Builds the network and its parameters as a run's configuration says.
-pub fn build_network(
-    model: &ModelConfig,
-    classes: usize,
-    gammas: &[f64],
-    seed: u64,
-    device: &Device,
-) -> candle_core::Result<(Network, Params)> {
-    let mut params = Params::new(seed, device, DType::F32);
-    let net = Network::new(model, classes, gammas, &mut params)?;
-    Ok((net, params))
-}
-
-/// A sample's voxels in voxel-grid order: neighbours in space become neighbours in the rows, which
-/// the kNN-graph kernel exploits (the network itself does not depend on the order of its points).
-pub fn voxel_order(mut voxel: Vec<u32>) -> Vec<u32> {
-    voxel.sort_unstable();
-    voxel
-}
-
-/// Predicts every voxel of a scan: a tiling of samples that covers each voxel at least once, each
-/// voxel taking the class of its highest summed softmax over the samples that hold it.
-pub fn predict_voxels(
-    net: &Network,
-    scan: &ScanData,
-    n_v: usize,
-    rng: &mut ChaCha8Rng,
-    device: &Device,
-) -> candle_core::Result<Vec<u16>> {
-    predict_voxels_in_passes(net, scan, n_v, 1, rng, device)
-}
-
-/// As [`predict_voxels`] with `passes` independent tilings voting together: each voxel is seen in
-/// `passes` different random samples (test-time ensembling), at `passes` times the cost.
-pub fn predict_voxels_in_passes(
-    net: &Network,
-    scan: &ScanData,
-    n_v: usize,
-    passes: usize,
-    rng: &mut ChaCha8Rng,
-    device: &Device,
-) -> candle_core::Result<Vec<u16>> {
-    let classes = net.classes;
-    let mut votes = vec![0f32; scan.len() * classes];
-    let tiles: Vec<Vec<u32>> =
-        (0..passes.max(1)).flat_map(|_| tile_cover(scan.len(), n_v, rng)).map(|t| voxel_order(t.voxel)).collect();
-    let probabilities = |voxel: &Vec<u32>| -> candle_core::Result<Vec<Vec<f32>>> {
-        candle_nn::ops::softmax(&sample_logits(net, scan, voxel, device)?, 1)?.to_vec2::<f32>()
-    };
-    // Tiles side by side, one a single-thread worker (as training runs samples); votes summed in
-    // tile order, so the result does not depend on the number of workers.
-    let pools = crate::step::worker_pools(tiles.len()).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-    let probs = crate::step::side_by_side(&pools, tiles.iter().collect(), probabilities);
-    for (prob, voxel) in probs.into_iter().zip(&tiles) {
-        let prob = prob?;
-        for (p, &v) in prob.iter().zip(voxel) {
-            for (acc, x) in votes[v as usize * classes..(v as usize + 1) * classes].iter_mut().zip(p) {
-                *acc += x;
-            }
-        }
-    }
-    Ok(votes
-        .chunks_exact(classes)
-        .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
-        .collect())
-}
-
-/// The network's logits `[voxels, classes]` for the sample `voxel` of `scan` (no augmentation).
-pub fn sample_logits(net: &Network, scan: &ScanData, voxel: &[u32], device: &Device) -> candle_core::Result<Tensor> {
-    let rows = gather_sample(scan, voxel, &net.config, None);
-    let input = to_input(std::slice::from_ref(&rows), scan.pim_dim(), scan.k, device)?;
-    Ok(net.forward(&input, None)?.logits)
-}
-
 /// Voxel-level validation over `scans`.
 pub fn validate(
     net: &Network,
@@ -300,7 +213,7 @@ fn class_weights(scans: &[ScanData], classes: usize, power: f64) -> Option<Vec<f
     Some(crate::loss::inverse_frequency_weights(&counts, power))
 }
 
-fn append_log(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> {
+fn append_log(path: &Path, value: &serde_json::Value) -> Result<(), ModelError> {
     let mut f =
         std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| gidseg_io::Error::io(path, e))?;
     writeln!(f, "{value}").map_err(|e| gidseg_io::Error::io(path, e))?;
@@ -308,7 +221,7 @@ fn append_log(path: &Path, value: &serde_json::Value) -> Result<(), TrainError> 
 }
 
 /// Drops log lines past `step` (written after the checkpoint a resumed run starts from).
-fn truncate_log(path: &Path, step: u64) -> Result<(), TrainError> {
+fn truncate_log(path: &Path, step: u64) -> Result<(), ModelError> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
     let kept: Vec<&str> = text
         .lines()
@@ -330,11 +243,11 @@ pub fn train(
     val_scans: &[ScanData],
     stop: &AtomicBool,
     progress: &mut dyn FnMut(Progress),
-) -> Result<TrainSummary, TrainError> {
+) -> Result<TrainSummary, ModelError> {
     let (mcfg, tcfg) = (setup.model, setup.train);
-    tcfg.validate().map_err(TrainError::Config)?;
+    tcfg.validate().map_err(ModelError::Config)?;
     if train_scans.iter().all(|s| s.annotated() == 0) {
-        return Err(TrainError::Config("no annotated voxel in the training scans".into()));
+        return Err(ModelError::Config("no annotated voxel in the training scans".into()));
     }
     let started = Instant::now();
     let classes = setup.class_names.len();
@@ -343,7 +256,7 @@ pub fn train(
     let mut trainer = Trainer::new(net, params, tcfg.adam(), tcfg.lambda_adv)?;
     let weights = class_weights(train_scans, classes, tcfg.class_weight_power);
     let pools = crate::step::worker_pools(tcfg.batch_size)
-        .map_err(|e| TrainError::Config(format!("cannot start the training workers: {e}")))?;
+        .map_err(|e| ModelError::Config(format!("cannot start the training workers: {e}")))?;
     let rare: Vec<Vec<u32>> = train_scans.iter().map(|s| rare_voxels(s, classes, tcfg.rare_class_max)).collect();
     std::fs::create_dir_all(&setup.out).map_err(|e| gidseg_io::Error::io(&setup.out, e))?;
     let last_path = setup.out.join("last.safetensors");
@@ -357,7 +270,7 @@ pub fn train(
     if setup.resume && last_path.exists() {
         let (tensors, info) = checkpoint::load(&last_path, &setup.device)?;
         if !same_config(&info.config, &setup.run_config) {
-            return Err(TrainError::Config(format!(
+            return Err(ModelError::Config(format!(
                 "{}: the run's configuration differs from the checkpoint's; start a new run folder",
                 last_path.display()
             )));
@@ -365,23 +278,23 @@ pub fn train(
         trainer
             .params
             .assign(&model_weights(&tensors))
-            .map_err(|m| TrainError::Config(format!("{}: {m}", last_path.display())))?;
+            .map_err(|m| ModelError::Config(format!("{}: {m}", last_path.display())))?;
         let (g_steps, d_steps) = info.optimizer_steps.unwrap_or((0, 0));
-        trainer.opt_net.load_state(&tensors, "adam_net.", g_steps).map_err(TrainError::Config)?;
+        trainer.opt_net.load_state(&tensors, "adam_net.", g_steps).map_err(ModelError::Config)?;
         if let Some(opt) = trainer.opt_disc.as_mut() {
-            opt.load_state(&tensors, "adam_disc.", d_steps).map_err(TrainError::Config)?;
+            opt.load_state(&tensors, "adam_disc.", d_steps).map_err(ModelError::Config)?;
         }
         (epoch, step, skip_in_epoch, best_miou) = (info.epoch, info.step, info.step_in_epoch, info.best_miou);
         last_metrics = info.metrics.and_then(|m| serde_json::from_value(m).ok());
         truncate_log(&log_path, step)?;
     } else if last_path.exists() && !setup.resume {
-        return Err(TrainError::Config(format!(
+        return Err(ModelError::Config(format!(
             "{} already holds a run; pass --resume to continue it or choose another --out",
             setup.out.display()
         )));
     }
 
-    let save = |trainer: &Trainer, path: &Path, with_state: bool, info: CheckpointInfo| -> Result<(), TrainError> {
+    let save = |trainer: &Trainer, path: &Path, with_state: bool, info: CheckpointInfo| -> Result<(), ModelError> {
         let mut tensors = trainer.params.tensors();
         if with_state {
             tensors.extend(trainer.opt_net.state_tensors("adam_net."));
@@ -509,35 +422,6 @@ fn same_config(stored: &serde_json::Value, run: &serde_json::Value) -> bool {
             (crate::run::RunConfig::from_json(stored), crate::run::RunConfig::from_json(run)),
             (Ok(a), Ok(b)) if a == b
         )
-}
-
-/// The model's own tensors of a checkpoint, without the optimiser moments (`adam_*`).
-fn model_weights(tensors: &BTreeMap<String, Tensor>) -> BTreeMap<String, Tensor> {
-    tensors.iter().filter(|(k, _)| !k.starts_with("adam_")).map(|(k, v)| (k.clone(), v.clone())).collect()
-}
-
-/// Loads a checkpoint's network for prediction: its parameters, configuration and class names.
-pub fn load_network(
-    path: &Path,
-    model: &ModelConfig,
-    device: &Device,
-) -> Result<(Network, Params, CheckpointInfo), TrainError> {
-    let (tensors, info) = checkpoint::load(path, device)?;
-    let (net, params) = network_from(path, &tensors, &info, model, device)?;
-    Ok((net, params, info))
-}
-
-/// The network of a loaded checkpoint (`path` names it in errors).
-pub(crate) fn network_from(
-    path: &Path,
-    tensors: &BTreeMap<String, Tensor>,
-    info: &CheckpointInfo,
-    model: &ModelConfig,
-    device: &Device,
-) -> Result<(Network, Params), TrainError> {
-    let (net, params) = build_network(model, info.class_names.len(), &info.gammas, 0, device)?;
-    params.assign(&model_weights(tensors)).map_err(|m| TrainError::Config(format!("{}: {m}", path.display())))?;
-    Ok((net, params))
 }
 
 #[cfg(test)]

@@ -6,8 +6,9 @@
 use candle_core::Device;
 use gidseg_geom::prepare::{LocalMap, prepare};
 use gidseg_io::LabelSchema;
+use gidseg_model::infer::{load_network, predict_voxels};
 use gidseg_model::run::RunConfig;
-use gidseg_model::train::{TrainConfig, load_network, predict_voxels, train};
+use gidseg_model::train::{TrainConfig, train};
 use rand::SeedableRng;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;

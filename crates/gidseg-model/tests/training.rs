@@ -4,7 +4,8 @@ use candle_core::Device;
 use gidseg_io::schema::IGNORE;
 use gidseg_model::config::ModelConfig;
 use gidseg_model::dataset::ScanData;
-use gidseg_model::train::{Progress, TrainConfig, TrainSetup, load_network, predict_voxels, train};
+use gidseg_model::infer::{load_network, predict_voxels};
+use gidseg_model::train::{Progress, TrainConfig, TrainSetup, train};
 use rand::{Rng, SeedableRng};
 use std::sync::atomic::AtomicBool;
 

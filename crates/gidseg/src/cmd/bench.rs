@@ -56,7 +56,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let mut predictor = Predictor::load(&args.checkpoint, None, &candle_core::Device::Cpu)?;
     predictor.set_crop_radius(args.crop_radius);
-    let units = gidseg_geom::cache::units_for_input(&args.scan, None, &predictor.config.preprocess)?;
+    let units = gidseg_geom::units::units_for_input(&args.scan, None, &predictor.config.preprocess)?;
     let [(dataset, unit)] = &units[..] else { bail!("{}: expected one scan", args.scan.display()) };
     let coverage = args.coverage.into();
     let (mut steps, mut totals): ([Vec<f64>; 3], Vec<f64>) = Default::default();

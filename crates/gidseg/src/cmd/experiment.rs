@@ -11,7 +11,7 @@
 use super::{demo, predict, preprocess, train};
 use anyhow::{Context, Result, bail};
 use gidseg_eval::tables::{self, CellResult};
-use gidseg_geom::cache::{Dataset, schema_for};
+use gidseg_geom::units::{Dataset, schema_for};
 use gidseg_io::kitti::Sequence;
 use gidseg_model::config::ModelKind;
 use gidseg_model::run::RunConfig;

@@ -2,7 +2,7 @@
 //! own file convention.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::cache::{Dataset, Unit, units_for_input};
+use gidseg_geom::units::{Dataset, Unit, units_for_input};
 use gidseg_model::predict::{Coverage, Predictor, StepTimes};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;

@@ -1,8 +1,9 @@
 //! `gidseg preprocess`: a dataset's scans (or sub-maps) into the network's cache, incrementally.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::cache::{self, Dataset, Outcome};
+use gidseg_geom::cache::{self, Outcome};
 use gidseg_geom::config::Config;
+use gidseg_geom::units::{self, Dataset};
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -69,7 +70,7 @@ pub fn run(args: PreprocessArgs) -> Result<()> {
         None => Config::default(),
     };
     let dataset: Dataset = args.dataset.into();
-    let units = cache::discover(dataset, &args.root, args.sequences.as_deref(), &cfg)?;
+    let units = units::discover(dataset, &args.root, args.sequences.as_deref(), &cfg)?;
     if units.is_empty() {
         bail!("{}: no {} data found", args.root.display(), dataset.name());
     }

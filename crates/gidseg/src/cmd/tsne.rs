@@ -8,13 +8,14 @@
 //! their labelled points; unlabelled ones are left out.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::cache::{prepare_unit, units_for_input};
+use gidseg_geom::prepare::prepare_unit;
 use gidseg_geom::sample::tile_cover;
+use gidseg_geom::units::units_for_input;
 use gidseg_io::schema::IGNORE;
 use gidseg_model::dataset::{gather_sample, to_input};
+use gidseg_model::infer::voxel_order;
 use gidseg_model::predict::Predictor;
 use gidseg_model::step::{side_by_side, worker_pools};
-use gidseg_model::train::voxel_order;
 use gidseg_viz::heatmap::thousands;
 use gidseg_viz::tsne::{TsneParams, embed, scatter, subsample_per_class};
 use rand_chacha::ChaCha8Rng;

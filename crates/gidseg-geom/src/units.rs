@@ -1,0 +1,269 @@
+//! Datasets and their units of work: which scans (with their sequence windows) and which pose-less
+//! cloud files a dataset root or a prediction input holds. Preprocessing and prediction both start
+//! here; [`crate::prepare::prepare_unit`] then reads and prepares one unit.
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+use gidseg_io::kitti::Sequence;
+use gidseg_io::{LabelSchema, Transform};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// The datasets `gidseg preprocess` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Dataset {
+    /// `ROOT/sequences/NN/velodyne/*.bin` with labels, poses and calibration.
+    SemanticKitti,
+    /// `ROOT/*.txt` clouds with `*.labels` beside them.
+    Semantic3d,
+    /// `ROOT/*.las`, `*.laz` (labels: the classification).
+    Las,
+    /// `ROOT/*.ply` (labels: a label vertex property).
+    Ply,
+}
+
+impl Dataset {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Dataset::SemanticKitti => "semantic-kitti",
+            Dataset::Semantic3d => "semantic3d",
+            Dataset::Las => "las",
+            Dataset::Ply => "ply",
+        }
+    }
+
+    /// File extensions of a pose-less dataset's clouds.
+    pub(crate) fn extensions(&self) -> &'static [&'static str] {
+        match self {
+            Dataset::SemanticKitti => &[],
+            Dataset::Semantic3d => &["txt"],
+            Dataset::Las => &["las", "laz"],
+            Dataset::Ply => &["ply"],
+        }
+    }
+}
+
+/// One unit of work: a scan with its window, or a pose-less cloud file (cut into tiles).
+#[derive(Debug, Clone)]
+pub struct Unit {
+    /// `SEQ/SCAN` or the file's stem.
+    pub id: String,
+    /// Every file the unit's entries are made from.
+    pub sources: Vec<PathBuf>,
+    pub(crate) kind: UnitKind,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) enum UnitKind {
+    Scan {
+        seq: Sequence,
+        names: Arc<Vec<String>>,
+        t: usize,
+        to_world: Option<Arc<Vec<Transform>>>,
+    },
+    File {
+        path: PathBuf,
+        labels: Option<PathBuf>,
+    },
+    /// A scan file outside a sequence layout: no poses, so no accumulation.
+    LoneScan {
+        path: PathBuf,
+        labels: Option<PathBuf>,
+    },
+}
+
+/// The sparse label file a user made for a scan or file, in `labels_dir` (same layout).
+pub(crate) fn user_sparse_path(cfg: &Config, dataset: Dataset, id: &str) -> Option<PathBuf> {
+    let dir = cfg.sparse.labels_dir.as_ref()?;
+    Some(match dataset {
+        Dataset::SemanticKitti => {
+            let (seq, scan) = id.split_once('/').unwrap_or(("", id));
+            Sequence::new(dir, seq).label_path(scan)
+        }
+        _ => dir.join(format!("{id}.label")),
+    })
+}
+
+/// The units of a dataset under `root` (`sequences` selects SemanticKITTI sequences; all when
+/// `None`), in a stable order.
+pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<Unit>> {
+    let mut units = Vec::new();
+    if dataset == Dataset::SemanticKitti {
+        let ids: Vec<String> = match sequences {
+            Some(s) => s.to_vec(),
+            None => gidseg_io::kitti::sequence_ids(root, "velodyne")?,
+        };
+        for id in ids {
+            let seq = Sequence::new(root, &id);
+            let names = Arc::new(seq.scan_names()?);
+            let w = cfg.accumulate.window;
+            let to_world = if w > 0 && names.len() > 1 { Some(Arc::new(seq.scan_to_world()?)) } else { None };
+            for t in 0..names.len() {
+                let range = crate::accumulate::window(t, w, names.len());
+                let mut sources = Vec::new();
+                for k in range.clone() {
+                    sources.push(seq.scan_path(&names[k]));
+                    let lp = seq.label_path(&names[k]);
+                    if lp.exists() {
+                        sources.push(lp);
+                    }
+                    if let Some(sp) = user_sparse_path(cfg, dataset, &format!("{id}/{}", names[k])) {
+                        sources.push(sp);
+                    }
+                }
+                if range.len() > 1 {
+                    sources.push(seq.poses_path());
+                    sources.push(seq.calib_path());
+                }
+                units.push(Unit {
+                    id: format!("{id}/{}", names[t]),
+                    sources,
+                    kind: UnitKind::Scan { seq: seq.clone(), names: names.clone(), t, to_world: to_world.clone() },
+                });
+            }
+        }
+    } else {
+        let mut files: Vec<PathBuf> = std::fs::read_dir(root)
+            .map_err(|e| gidseg_io::Error::io(root, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let ext = p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+                p.is_file() && dataset.extensions().contains(&ext.as_str())
+            })
+            .collect();
+        files.sort();
+        for path in files {
+            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());
+            let mut sources = vec![path.clone()];
+            sources.extend(labels.iter().cloned());
+            if let Some(sp) = user_sparse_path(cfg, dataset, &stem) {
+                sources.push(sp);
+            }
+            units.push(Unit { id: stem, sources, kind: UnitKind::File { path, labels } });
+        }
+    }
+    Ok(units)
+}
+
+impl Unit {
+    /// The unit's source cloud file (a scan or a pose-less cloud).
+    pub fn cloud_path(&self) -> PathBuf {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => seq.scan_path(&names[*t]),
+            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => path.clone(),
+        }
+    }
+
+    /// The SemanticKITTI sequence and scan name of a scan unit inside a sequence layout.
+    pub fn sequence_scan(&self) -> Option<(&Sequence, &str)> {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => Some((seq, names[*t].as_str())),
+            _ => None,
+        }
+    }
+}
+
+/// `DIR/sequences/NN/velodyne` -> (DIR, NN): the scan folder of a SemanticKITTI layout.
+fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
+    let seq_dir = dir.parent()?;
+    let sequences = seq_dir.parent()?;
+    let seq = seq_dir.file_name()?.to_string_lossy().into_owned();
+    (dir.file_name()? == "velodyne" && sequences.file_name()? == "sequences")
+        .then(|| (sequences.parent().unwrap_or(Path::new("")).to_path_buf(), seq))
+}
+
+/// The dataset kind a cloud file belongs to, by its format; `None` for label files and unknown ones.
+fn dataset_of(path: &Path) -> Option<Dataset> {
+    match gidseg_io::Format::detect(path).ok()? {
+        gidseg_io::Format::RawBin { .. } => Some(Dataset::SemanticKitti),
+        gidseg_io::Format::Semantic3dTxt => Some(Dataset::Semantic3d),
+        gidseg_io::Format::Las { .. } => Some(Dataset::Las),
+        gidseg_io::Format::Ply => Some(Dataset::Ply),
+        _ => None,
+    }
+}
+
+/// The units of whatever a user points prediction at: a dataset root (`sequences/NN/...`, limited
+/// to `sequences` when given), a sequence's `velodyne` folder, one scan of a sequence (accumulated
+/// with its neighbours as `cfg` says), a lone scan file, a LAS / LAZ / PLY / Semantic3D file, or a
+/// folder of such files. Each with the dataset kind it is read as.
+pub fn units_for_input(path: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<(Dataset, Unit)>> {
+    let kitti = |root: &Path, seqs: Option<&[String]>| -> Result<Vec<(Dataset, Unit)>> {
+        Ok(discover(Dataset::SemanticKitti, root, seqs, cfg)?
+            .into_iter()
+            .map(|u| (Dataset::SemanticKitti, u))
+            .collect())
+    };
+    if path.is_dir() {
+        if path.join("sequences").is_dir() {
+            return kitti(path, sequences);
+        }
+        if let Some((root, seq)) = kitti_layout(path) {
+            return kitti(&root, Some(&[seq]));
+        }
+        let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| gidseg_io::Error::io(path, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && dataset_of(p).is_some())
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::input(path, format!("no point-cloud files here ({})", gidseg_io::Format::SUPPORTED)));
+        }
+        return files.iter().map(|f| single_file_unit(f, cfg)).collect();
+    }
+    if !path.exists() {
+        return Err(gidseg_io::Error::io(path, std::io::Error::from(std::io::ErrorKind::NotFound)).into());
+    }
+    single_file_unit(path, cfg).map(|u| vec![u])
+}
+
+/// The unit of one cloud file (see [`units_for_input`]).
+fn single_file_unit(path: &Path, cfg: &Config) -> Result<(Dataset, Unit)> {
+    let dataset = dataset_of(path).ok_or_else(|| {
+        Error::input(path, format!("not a point-cloud file to predict (supported: {})", gidseg_io::Format::SUPPORTED))
+    })?;
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    if dataset == Dataset::SemanticKitti {
+        if let Some((root, seq)) = path.parent().and_then(kitti_layout) {
+            let id = format!("{seq}/{stem}");
+            let unit = discover(Dataset::SemanticKitti, &root, Some(&[seq]), cfg)?
+                .into_iter()
+                .find(|u| u.id == id)
+                .ok_or_else(|| Error::input(path, "scan not found in its sequence"))?;
+            return Ok((dataset, unit));
+        }
+        let labels = path.parent().and_then(|d| d.parent()).map(|d| d.join("labels").join(format!("{stem}.label")));
+        let labels = labels.filter(|p| p.exists());
+        let mut sources = vec![path.to_path_buf()];
+        sources.extend(labels.iter().cloned());
+        return Ok((
+            dataset,
+            Unit { id: stem, sources, kind: UnitKind::LoneScan { path: path.to_path_buf(), labels } },
+        ));
+    }
+    let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());
+    let mut sources = vec![path.to_path_buf()];
+    sources.extend(labels.iter().cloned());
+    Ok((dataset, Unit { id: stem, sources, kind: UnitKind::File { path: path.to_path_buf(), labels } }))
+}
+
+/// The label schema of a run: the config's, else the paper's six classes for SemanticKITTI, else
+/// the format's own.
+pub fn schema_for(dataset: Dataset, cfg: &Config, units: &[Unit]) -> Result<LabelSchema> {
+    let name = match (&cfg.labels.schema, dataset) {
+        (Some(s), _) => s.clone(),
+        (None, Dataset::SemanticKitti) => "semantic-kitti-6".to_string(),
+        (None, _) => match units.iter().find_map(|u| match &u.kind {
+            UnitKind::File { path, .. } | UnitKind::LoneScan { path, .. } => Some(path.clone()),
+            _ => None,
+        }) {
+            Some(p) => gidseg_io::Format::detect(&p)?.default_schema().to_string(),
+            None => "semantic-kitti".to_string(),
+        },
+    };
+    Ok(LabelSchema::load(&name)?)
+}
