@@ -74,8 +74,12 @@ impl SourceStamp {
 /// The manifest's record of one unit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EntryRecord {
-    /// Files written for the unit, relative to the cache folder.
+    /// The unit's cache entries (`.safetensors`), relative to the cache folder.
     pub files: Vec<String>,
+    /// Other files written for the unit (the `sparse.export` label files), relative to the cache
+    /// folder: outputs for other tools, not entries.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub exports: Vec<String>,
     pub sources: Vec<SourceStamp>,
     /// Points read (the whole local map or file) and global voxels written.
     pub points: usize,
@@ -197,15 +201,13 @@ pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
     Ok(meta.iter().filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string()))).collect())
 }
 
-/// The files a scan unit writes (known before it runs); tiles of a file are known only afterwards.
-fn predicted_files(unit: &Unit, dataset: Dataset, cfg: &Config) -> Option<Vec<String>> {
+/// The entries and exports a scan unit writes (known before it runs); tiles of a file are known
+/// only afterwards.
+fn predicted_files(unit: &Unit, dataset: Dataset, cfg: &Config) -> Option<(Vec<String>, Vec<String>)> {
     match unit.kind {
         UnitKind::Scan { .. } => {
-            let mut f = vec![format!("{}.safetensors", unit.id)];
-            if cfg.sparse.export {
-                f.push(export_path(dataset, &unit.id));
-            }
-            Some(f)
+            let exports = if cfg.sparse.export { vec![export_path(dataset, &unit.id)] } else { Vec::new() };
+            Some((vec![format!("{}.safetensors", unit.id)], exports))
         }
         UnitKind::File { .. } | UnitKind::LoneScan { .. } => None,
     }
@@ -225,28 +227,27 @@ fn current(
 ) -> Option<EntryRecord> {
     if let Some(r) = recorded
         && r.sources == stamps
-        && r.files.iter().all(|f| out.join(f).exists())
+        && r.files.iter().chain(&r.exports).all(|f| out.join(f).exists())
+        // A record of an older version listed exported labels among its entries: redo it.
+        && r.files.iter().all(|f| f.ends_with(".safetensors"))
     {
         return Some(r.clone());
     }
-    let files = predicted_files(unit, dataset, cfg)?;
-    if !files_current(out, &files, hash, stamps) {
+    let (files, exports) = predicted_files(unit, dataset, cfg)?;
+    if !files_current(out, &files, hash, stamps) || !exports.iter().all(|f| out.join(f).exists()) {
         return None;
     }
     let meta = read_metadata(&out.join(&files[0])).ok()?;
     let num = |k: &str| meta.get(k).and_then(|v| v.parse().ok()).unwrap_or(0);
-    Some(EntryRecord { points: num("points"), voxels: num("voxels"), files, sources: stamps.to_vec() })
+    Some(EntryRecord { points: num("points"), voxels: num("voxels"), files, exports, sources: stamps.to_vec() })
 }
 
-/// Whether `files` (relative to `dir`) all exist and carry this config hash and these sources.
+/// Whether the entries `files` (relative to `dir`) all exist and carry this config hash and these
+/// sources.
 fn files_current(dir: &Path, files: &[String], hash: &str, stamps: &[SourceStamp]) -> bool {
     let want = serde_json::to_string(stamps).expect("stamps serialise");
     files.iter().all(|f| {
-        let p = dir.join(f);
-        if !f.ends_with(".safetensors") {
-            return p.exists();
-        }
-        read_metadata(&p)
+        read_metadata(&dir.join(f))
             .is_ok_and(|m| m.get("config_hash").map(String::as_str) == Some(hash) && m.get("sources") == Some(&want))
     })
 }
@@ -358,7 +359,13 @@ fn process(
         ])
     };
     let prepared = prepare_unit(unit, dataset, cfg, schema, true)?;
-    let mut rec = EntryRecord { files: Vec::new(), sources: stamps.to_vec(), points: prepared.points_read, voxels: 0 };
+    let mut rec = EntryRecord {
+        files: Vec::new(),
+        exports: Vec::new(),
+        sources: stamps.to_vec(),
+        points: prepared.points_read,
+        voxels: 0,
+    };
     for part in &prepared.parts {
         let rel = format!("{}.safetensors", part.scan.name);
         write_entry(
@@ -376,7 +383,7 @@ fn process(
     {
         let rel = export_path(dataset, &unit.id);
         write_sparse_file(&out.join(&rel), raw, sparse)?;
-        rec.files.push(rel);
+        rec.exports.push(rel);
     }
     Ok(rec)
 }

@@ -141,8 +141,25 @@ fn a_killed_run_resumes_and_a_corrupt_source_is_reported() {
 fn an_entry_reads_back_with_consistent_shapes_and_sparse_labels() {
     let mut cfg = single();
     cfg.sparse.export = true;
-    let (_dir, _root, out, _seq, s) = fresh(&cfg);
+    let (_dir, root, out, _seq, s) = fresh(&cfg);
     assert_eq!(s.done, 3);
+    // The exported labels are outputs, not entries: every listed entry reads as one (what
+    // `gidseg train` does), and each scan has its one export beside it.
+    assert_eq!(s.entries, 3, "3 scans make 3 entries, whatever they export");
+    let manifest = Manifest::read(&out).unwrap();
+    for (name, record) in &manifest.entries {
+        for f in &record.files {
+            Entry::read(&out.join(f)).unwrap_or_else(|e| panic!("entry {name}: {f}: {e}"));
+        }
+        let (seq, scan) = name.split_once('/').unwrap();
+        assert_eq!(record.exports, [format!("sparse/sequences/{seq}/labels/{scan}.label")]);
+        assert!(out.join(&record.exports[0]).is_file());
+    }
+    // A rerun finds the exports current; a lost export is written again.
+    assert_eq!(run(&root, &out, &cfg).skipped, 3);
+    std::fs::remove_file(out.join("sparse/sequences/00/labels/000001.label")).unwrap();
+    let again = run(&root, &out, &cfg);
+    assert_eq!((again.done, again.skipped), (1, 2));
     let entry = Entry::read(&out.join("00/000000.safetensors")).unwrap();
     let e = &entry.scan;
     let (m, k) = (e.len(), e.k);
