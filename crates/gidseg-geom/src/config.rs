@@ -178,12 +178,8 @@ impl Default for BroadcastConfig {
     }
 }
 
-fn positive(origin: &Path, name: &str, v: f32) -> Result<()> {
-    if v > 0.0 && v.is_finite() {
-        Ok(())
-    } else {
-        Err(Error::config(origin, format!("{name} must be positive, got {v}")))
-    }
+fn positive(name: &str, v: f32) -> std::result::Result<(), String> {
+    if v > 0.0 && v.is_finite() { Ok(()) } else { Err(format!("{name} must be positive, got {v}")) }
 }
 
 impl Config {
@@ -206,35 +202,37 @@ impl Config {
 
     /// Checks every value; `origin` names the config in errors.
     pub fn validate(&self, origin: &Path) -> Result<()> {
-        positive(origin, "accumulate.crop_radius", self.accumulate.crop_radius)?;
+        self.check().map_err(|msg| Error::config(origin, msg))
+    }
+
+    /// Checks every value: the first problem, naming its key, as one message.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        positive("accumulate.crop_radius", self.accumulate.crop_radius)?;
         for (a, v) in ["x", "y", "z"].iter().zip(self.accumulate.submap) {
-            positive(origin, &format!("accumulate.submap {a}"), v)?;
+            positive(&format!("accumulate.submap {a}"), v)?;
         }
-        positive(origin, "voxel.dense", self.voxel.dense)?;
-        positive(origin, "voxel.global", self.voxel.global)?;
-        positive(origin, "neighbors.radius", self.neighbors.radius)?;
-        positive(origin, "broadcast.radius", self.broadcast.radius)?;
+        positive("voxel.dense", self.voxel.dense)?;
+        positive("voxel.global", self.voxel.global)?;
+        positive("neighbors.radius", self.neighbors.radius)?;
+        positive("broadcast.radius", self.broadcast.radius)?;
         if self.sample.n_v == 0 {
-            return Err(Error::config(origin, "sample.n_v must be at least 1"));
+            return Err("sample.n_v must be at least 1".into());
         }
         if self.neighbors.k == 0 {
-            return Err(Error::config(origin, "neighbors.k must be at least 1"));
+            return Err("neighbors.k must be at least 1".into());
         }
         if self.pim.kernels != self.pim.gammas.len() {
-            return Err(Error::config(
-                origin,
-                format!(
-                    "pim.kernels (J) is {} but pim.gammas holds {} values",
-                    self.pim.kernels,
-                    self.pim.gammas.len()
-                ),
+            return Err(format!(
+                "pim.kernels (J) is {} but pim.gammas holds {} values",
+                self.pim.kernels,
+                self.pim.gammas.len()
             ));
         }
         for &g in &self.pim.gammas {
-            positive(origin, "each of pim.gammas", g)?;
+            positive("pim.gammas (each)", g)?;
         }
         if !(self.sparse.ratio > 0.0 && self.sparse.ratio <= 1.0) {
-            return Err(Error::config(origin, format!("sparse.ratio must lie in (0, 1], got {}", self.sparse.ratio)));
+            return Err(format!("sparse.ratio must lie in (0, 1], got {}", self.sparse.ratio));
         }
         Ok(())
     }

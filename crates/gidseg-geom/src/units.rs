@@ -34,8 +34,24 @@ impl Dataset {
         }
     }
 
+    /// Whether `path` has the extension of one of this pose-less dataset's clouds.
+    fn holds(&self, path: &Path) -> bool {
+        let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
+        self.extensions().contains(&ext.as_str())
+    }
+
+    /// What `--root` of this dataset holds, for messages.
+    pub fn layout(&self) -> &'static str {
+        match self {
+            Dataset::SemanticKitti => "expected ROOT/sequences/NN/velodyne/*.bin, with labels/, poses.txt, calib.txt",
+            Dataset::Semantic3d => "expected *.txt clouds with *.labels beside them, or one such file",
+            Dataset::Las => "expected *.las / *.laz files, or one such file",
+            Dataset::Ply => "expected *.ply files, or one such file",
+        }
+    }
+
     /// File extensions of a pose-less dataset's clouds.
-    pub(crate) fn extensions(&self) -> &'static [&'static str] {
+    fn extensions(&self) -> &'static [&'static str] {
         match self {
             Dataset::SemanticKitti => &[],
             Dataset::Semantic3d => &["txt"],
@@ -86,9 +102,63 @@ pub(crate) fn user_sparse_path(cfg: &Config, dataset: Dataset, id: &str) -> Opti
     })
 }
 
+/// Fails with one clear message where `root` cannot hold `dataset`: missing, a file of another
+/// kind, or a folder without the layout (with a hint where it holds another dataset's files).
+fn check_root(dataset: Dataset, root: &Path) -> Result<()> {
+    if !root.exists() {
+        return Err(Error::input(root, format!("no such file or folder ({})", dataset.layout())));
+    }
+    if root.is_file() {
+        if dataset != Dataset::SemanticKitti && dataset.holds(root) {
+            return Ok(());
+        }
+        let what = match dataset {
+            Dataset::SemanticKitti => "a SemanticKITTI root is a folder".to_string(),
+            _ => format!("not a {} file", dataset.name()),
+        };
+        let hint = match dataset_of(root) {
+            Some(d) if d != dataset && d != Dataset::SemanticKitti => {
+                format!("; it is {}: --dataset {}", d.name(), d.name())
+            }
+            Some(Dataset::SemanticKitti) => "; to label one scan, use `gidseg predict --input`".to_string(),
+            _ => String::new(),
+        };
+        return Err(Error::input(root, format!("{what} ({}){hint}", dataset.layout())));
+    }
+    if dataset == Dataset::SemanticKitti && !root.join("sequences").is_dir() {
+        return Err(Error::input(
+            root,
+            format!(
+                "no sequences/ folder: not a SemanticKITTI root ({}){}",
+                dataset.layout(),
+                other_data_hint(dataset, root)
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `"; it holds LAS files: --dataset las"` where the folder `root` holds clouds of another dataset.
+fn other_data_hint(dataset: Dataset, root: &Path) -> String {
+    let Ok(rd) = std::fs::read_dir(root) else { return String::new() };
+    let mut found: Vec<Dataset> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .filter_map(|p| dataset_of(&p))
+        .filter(|d| *d != dataset && *d != Dataset::SemanticKitti)
+        .collect();
+    found.sort_by_key(|d| d.name());
+    found.dedup();
+    match found.first() {
+        Some(d) => format!("; it holds {} files: --dataset {}", d.name(), d.name()),
+        None => String::new(),
+    }
+}
+
 /// The units of a dataset under `root` (`sequences` selects SemanticKITTI sequences; all when
-/// `None`), in a stable order.
+/// `None`), in a stable order. For a pose-less dataset `root` may be one file.
 pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg: &Config) -> Result<Vec<Unit>> {
+    check_root(dataset, root)?;
     let mut units = Vec::new();
     if dataset == Dataset::SemanticKitti {
         let ids: Vec<String> = match sequences {
@@ -125,15 +195,23 @@ pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg
             }
         }
     } else {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(root)
-            .map_err(|e| gidseg_io::Error::io(root, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                let ext = p.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
-                p.is_file() && dataset.extensions().contains(&ext.as_str())
-            })
-            .collect();
+        // A single file is a dataset of one file.
+        let mut files: Vec<PathBuf> = if root.is_file() {
+            vec![root.to_path_buf()]
+        } else {
+            std::fs::read_dir(root)
+                .map_err(|e| gidseg_io::Error::io(root, e))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_file() && dataset.holds(p))
+                .collect()
+        };
         files.sort();
+        if files.is_empty() {
+            return Err(Error::input(
+                root,
+                format!("no {} files here ({}){}", dataset.name(), dataset.layout(), other_data_hint(dataset, root)),
+            ));
+        }
         for path in files {
             let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             let labels = (dataset == Dataset::Semantic3d).then(|| path.with_extension("labels")).filter(|p| p.exists());

@@ -58,7 +58,7 @@ impl RunConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        self.preprocess.validate(Path::new("config")).map_err(|e| e.to_string())?;
+        self.preprocess.check().map_err(|m| format!("preprocess.{m}"))?;
         self.model.validate()?;
         self.train.validate()
     }

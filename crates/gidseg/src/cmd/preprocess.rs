@@ -34,7 +34,7 @@ pub struct PreprocessArgs {
     /// The dataset's layout.
     #[arg(long, value_enum)]
     pub dataset: DatasetArg,
-    /// The dataset's folder.
+    /// The dataset's folder, or one file of a pose-less dataset (LAS / LAZ, PLY, Semantic3D).
     #[arg(long)]
     pub root: PathBuf,
     /// SemanticKITTI sequences to process, comma-separated (default: every sequence under ROOT).
