@@ -33,4 +33,13 @@ impl Error {
     pub fn schema(name: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Schema { name: name.into(), msg: msg.into() }
     }
+
+    /// The same error saying which reader found the file's content wrong (`read as PLY: ...`).
+    pub(crate) fn read_as(self, reader: &str) -> Self {
+        match self {
+            Error::Format { path, msg } => Error::Format { path, msg: format!("read as {reader}: {msg}") },
+            Error::Labels { path, msg } => Error::Labels { path, msg: format!("read as {reader}: {msg}") },
+            other => other,
+        }
+    }
 }

@@ -82,14 +82,15 @@ impl Format {
 pub fn read_cloud(path: &Path) -> Result<PointCloud> {
     let format = Format::detect(path)?;
     let cloud = match format {
-        Format::RawBin { columns } => crate::rawbin::read(path, columns)?,
-        Format::Semantic3dTxt => crate::semantic3d::read_txt(path)?,
-        Format::Las { .. } => crate::lasfile::read(path)?,
-        Format::Ply => crate::ply::read(path)?,
+        Format::RawBin { columns } => crate::rawbin::read(path, columns),
+        Format::Semantic3dTxt => crate::semantic3d::read_txt(path),
+        Format::Las { .. } => crate::lasfile::read(path),
+        Format::Ply => crate::ply::read(path),
         Format::KittiLabel | Format::Semantic3dLabels => {
             return Err(Error::format(path, "this is a label file: give it with --labels next to its scan"));
         }
-    };
+    }
+    .map_err(|e| e.read_as(&format.name()))?;
     if cloud.is_empty() {
         return Err(Error::format(path, "no points in file"));
     }

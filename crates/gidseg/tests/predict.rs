@@ -110,6 +110,34 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     assert!((tile.position(100)[0] - source.position(100)[0]).abs() < 0.01, "coordinates kept");
     assert!(tile.labels.unwrap().iter().all(|l| six_class_raw_ids().contains(l)));
 
+    // A folder with files that are no point clouds: each is reported with the reader tried and
+    // skipped, the scan among them is predicted all the same, and the exit code says it failed.
+    let mixed = dir.path().join("mixed");
+    std::fs::create_dir_all(&mixed).unwrap();
+    std::fs::write(mixed.join("notes.txt"), "some notes here\n").unwrap();
+    std::fs::write(mixed.join("bad.ply"), "garbage\n").unwrap();
+    std::fs::copy(&scan, mixed.join("000002.bin")).unwrap();
+    let mixed_out = dir.path().join("mixed_pred");
+    let o = gidseg(&[
+        "predict",
+        "--checkpoint",
+        ckpt,
+        "--input",
+        mixed.to_str().unwrap(),
+        "--out",
+        mixed_out.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "two of three inputs failed: {stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(stderr.contains("bad.ply: read as PLY: not a PLY file"), "{stderr}");
+    assert!(stderr.contains("notes.txt: read as Semantic3D .txt"), "{stderr}");
+    assert!(stderr.contains("2 of 3 inputs could not be predicted"), "{stderr}");
+    assert_eq!(gidseg_io::kitti::read_label_file(&mixed_out.join("000002.label")).unwrap().len(), 124478);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(mixed_out.join("predict_report.json")).unwrap()).unwrap();
+    assert_eq!((report["predicted"].as_u64(), report["failed"].as_array().map(Vec::len)), (Some(1), Some(2)));
+
     // End-to-end timing on the real scan.
     let bench = gidseg_json(&[
         "bench",

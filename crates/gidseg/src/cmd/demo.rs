@@ -255,6 +255,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         json: false,
     };
     let prediction = predict::predict(&pargs, false)?;
+    predict::failures(&prediction)?;
     println!(
         "  {} scans, {} points; median a scan: {:.0} ms ({:.0} ms network)",
         prediction.scans.len(),

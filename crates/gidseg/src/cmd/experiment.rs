@@ -234,7 +234,8 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             threads: None,
             json: false,
         };
-        predict::predict(&pargs, true)?;
+        let report = predict::predict(&pargs, true)?;
+        predict::failures(&report)?;
         pairs.extend(match scan {
             Some(s) => gidseg_eval::match_scans(
                 &Sequence::new(&pred_dir, seq.id.as_str()).prediction_path(s),

@@ -87,6 +87,14 @@ pub struct PredictArgs {
     pub json: bool,
 }
 
+/// An input that could not be predicted.
+#[derive(Debug, Clone, Serialize)]
+pub struct FailedInput {
+    pub id: String,
+    pub input: PathBuf,
+    pub error: String,
+}
+
 /// One scan's line of the report.
 #[derive(Debug, Clone, Serialize)]
 pub struct ScanReport {
@@ -110,6 +118,9 @@ pub struct PredictReport {
     pub scans: Vec<ScanReport>,
     pub predicted: usize,
     pub skipped: usize,
+    /// Inputs that could not be predicted (unreadable, not a point cloud...), each with its error;
+    /// the others are predicted all the same.
+    pub failed: Vec<FailedInput>,
     pub points: usize,
     pub seconds: f64,
     /// Medians over the predicted scans, milliseconds.
@@ -189,6 +200,7 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     );
     let coverage: Coverage = args.coverage.into();
     let mut scans = Vec::with_capacity(units.len());
+    let mut failed = Vec::new();
     for (dataset, unit) in &units {
         let format = args.format.unwrap_or_else(|| default_format(*dataset));
         let output = output_path(&args.out, unit, extension(format, unit));
@@ -209,15 +221,27 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
             bar.inc(1);
             continue;
         }
-        let pred = predictor
-            .predict_unit(unit, *dataset, coverage, args.seed)
-            .with_context(|| format!("predicting {}", unit.cloud_path().display()))?;
-        let t = Instant::now();
-        let raw = predictor.raw_labels(&pred.classes);
-        if let Some(dir) = output.parent() {
-            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        }
-        gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
+        // One input that cannot be read or written is reported and skipped; the others go on.
+        let outcome =
+            predictor.predict_unit(unit, *dataset, coverage, args.seed).map_err(anyhow::Error::from).and_then(|pred| {
+                let t = Instant::now();
+                let raw = predictor.raw_labels(&pred.classes);
+                if let Some(dir) = output.parent() {
+                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                }
+                gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
+                Ok((pred, t))
+            });
+        let (pred, t) = match outcome {
+            Ok(done) => done,
+            Err(e) => {
+                let error = crate::one_line(&e);
+                bar.suspend(|| eprintln!("failed: {}: {error}", unit.id));
+                failed.push(FailedInput { id: unit.id.clone(), input: unit.cloud_path(), error });
+                bar.inc(1);
+                continue;
+            }
+        };
         let write_ms = t.elapsed().as_secs_f64() * 1e3;
         let times = pred.times;
         scans.push(ScanReport {
@@ -242,6 +266,7 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
         coverage,
         predicted: done.len(),
         skipped: scans.len() - done.len(),
+        failed,
         points: done.iter().map(|s| s.points).sum(),
         seconds: start.elapsed().as_secs_f64(),
         median_ms: if done.is_empty() {
@@ -263,6 +288,15 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     Ok(report)
 }
 
+/// The run's error where inputs failed (after the others are written and reported).
+pub fn failures(report: &PredictReport) -> Result<()> {
+    if report.failed.is_empty() {
+        return Ok(());
+    }
+    let total = report.failed.len() + report.scans.len();
+    bail!("{} of {total} inputs could not be predicted (see above); the rest are predicted", report.failed.len())
+}
+
 pub fn run(args: PredictArgs) -> Result<()> {
     if let Some(t) = args.threads {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global().ok();
@@ -270,7 +304,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let report = predict(&args, args.json)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-        return Ok(());
+        return failures(&report);
     }
     let m = &report.median_ms;
     println!(
@@ -294,5 +328,5 @@ pub fn run(args: PredictArgs) -> Result<()> {
         }
     }
     println!("report: {}", args.out.join("predict_report.json").display());
-    Ok(())
+    failures(&report)
 }
