@@ -235,11 +235,60 @@ impl LabelSchema {
     pub fn raw_ids(&self) -> impl Iterator<Item = u32> + '_ {
         self.raw.keys().copied()
     }
+
+    /// Whether this schema's predictions read true in `target`'s id space: every raw id its classes
+    /// are written as names the same label there (semantic-kitti-6 writes SemanticKITTI ids, which
+    /// semantic-kitti reads; it does not write ASPRS codes).
+    pub fn writes_into(&self, target: &LabelSchema) -> bool {
+        self.name == target.name
+            || self
+                .classes
+                .iter()
+                .all(|c| target.raw.get(&c.raw_id).is_some_and(|t| self.raw.get(&c.raw_id).is_some_and(|r| r.0 == t.0)))
+    }
+
+    /// The raw id of `target` each of this schema's classes is written as when mapped by name: a
+    /// target class of the same name (its `learning_map_inv` id), else a target label named as the
+    /// class or as the raw label the class is written as; `None` where nothing matches.
+    pub fn map_into(&self, target: &LabelSchema) -> Vec<Option<u32>> {
+        let same = |a: &str, b: &str| a.eq_ignore_ascii_case(b);
+        self.classes
+            .iter()
+            .map(|c| {
+                let own_raw = self.raw.get(&c.raw_id).map(|r| r.0.as_str()).unwrap_or(&c.name);
+                target.classes.iter().find(|t| same(&t.name, &c.name)).map(|t| t.raw_id).or_else(|| {
+                    target.raw.iter().find(|(_, (n, _))| same(n, &c.name) || same(n, own_raw)).map(|(&id, _)| id)
+                })
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_schema_writes_into_the_id_spaces_that_name_its_ids_alike() {
+        let load = |n: &str| LabelSchema::load(n).unwrap();
+        let (kitti, kitti6, asprs, s3d) =
+            (load("semantic-kitti"), load("semantic-kitti-6"), load("asprs"), load("semantic3d"));
+        assert!(kitti6.writes_into(&kitti) && kitti.writes_into(&kitti) && asprs.writes_into(&asprs));
+        assert!(!kitti6.writes_into(&asprs), "40 road, 50 building... are no ASPRS codes");
+        assert!(!asprs.writes_into(&kitti), "ASPRS 2 ground, 6 building are no SemanticKITTI ids");
+        assert!(!s3d.writes_into(&kitti) && !kitti.writes_into(&s3d));
+        // By name: semantic-kitti-6's ground becomes ASPRS 2 ground, structure (written as 50
+        // building) ASPRS 6 building; vehicle, nature, human and object have no ASPRS name.
+        assert_eq!(kitti6.class_names(), ["ground", "structure", "vehicle", "nature", "human", "object"]);
+        assert_eq!(kitti6.map_into(&asprs), [Some(2), Some(6), None, None, None, None]);
+        // ASPRS into SemanticKITTI: building -> 50 building, ground -> none of SemanticKITTI's ids.
+        let names = asprs.class_names();
+        let to_kitti = asprs.map_into(&kitti);
+        assert_eq!(to_kitti[names.iter().position(|n| *n == "building").unwrap()], Some(50));
+        assert_eq!(to_kitti[names.iter().position(|n| *n == "ground").unwrap()], None);
+        // Into itself, every class maps to its own raw id.
+        assert_eq!(kitti6.map_into(&kitti6), kitti6.classes().iter().map(|c| Some(c.raw_id)).collect::<Vec<_>>());
+    }
 
     #[test]
     fn builtins_load_with_expected_class_counts() {

@@ -57,24 +57,18 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     assert_eq!(forced["predicted"].as_u64(), Some(1));
     assert_eq!(gidseg_io::kitti::read_label_file(&label_path).unwrap(), labels);
 
-    // The other formats carry the same labels: Semantic3D .labels, LAS classification, PLY property + colour.
-    for (format, ext) in [("labels", "labels"), ("las", "las"), ("ply", "ply")] {
-        let o = gidseg(&[&base[..], &["--format", format]].concat());
-        assert!(o.status.success(), "{format}: {}", String::from_utf8_lossy(&o.stderr));
-        let path = out.join(format!("sequences/00/predictions/000002.{ext}"));
-        let got = if ext == "labels" {
-            gidseg_io::read_labels(&path, labels.len()).unwrap()
-        } else {
-            let cloud = gidseg_io::read_cloud(&path).unwrap();
-            assert_eq!(cloud.len(), labels.len(), "{format}");
-            if ext == "ply" {
-                let rgb = cloud.rgb.as_ref().expect("coloured PLY");
-                assert_ne!(rgb[0], [0, 0, 0]);
-            }
-            cloud.labels.expect("labels in the file")
-        };
-        assert_eq!(got, labels, "{format} round trip");
+    // Formats of other id spaces (Semantic3D .labels, the LAS classification) are refused for a
+    // SemanticKITTI checkpoint; PLY, whose label property has no id space of its own, carries the
+    // same labels.
+    for format in ["labels", "las"] {
+        expect_clean_error(&[&base[..], &["--format", format]].concat(), "pass --force-schema to map the classes");
     }
+    let o = gidseg(&[&base[..], &["--format", "ply"]].concat());
+    assert!(o.status.success(), "ply: {}", String::from_utf8_lossy(&o.stderr));
+    let cloud = gidseg_io::read_cloud(&out.join("sequences/00/predictions/000002.ply")).unwrap();
+    assert_eq!(cloud.len(), labels.len());
+    assert_ne!(cloud.rgb.as_ref().expect("coloured PLY")[0], [0, 0, 0]);
+    assert_eq!(cloud.labels.expect("labels in the file"), labels, "PLY round trip");
 
     // The prediction scores against the real ground truth (the quick model is weak; the acceptance
     // run in the README trains the paper's network).
@@ -91,27 +85,48 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     let oa = eval["oa"].as_f64().unwrap();
     assert!(oa > 0.3 && oa <= 1.0, "OA {oa}");
 
-    // A LAS tile in, a LAS tile out with the prediction as classification, every point kept.
+    // Without --schema, eval reads the predictions with the checkpoint's schema (semantic-kitti-6,
+    // from predict_report.json), not the 19 classes a .label file defaults to.
+    let eval_default = gidseg_json(&[
+        "eval",
+        "--pred",
+        label_path.to_str().unwrap(),
+        "--gt",
+        data.join("semantickitti/sequences/00/labels/000002.label").to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(eval_default["schema"], "semantic-kitti-6");
+    assert_eq!(eval_default["miou"], eval["miou"]);
+    // Ground truth of nothing but unlabelled points scores nothing: an error, not a 0 % report.
+    let unlabelled = dir.path().join("unlabelled.label");
+    std::fs::write(&unlabelled, vec![0u8; 124478 * 4]).unwrap();
+    expect_clean_error(
+        &["eval", "--pred", label_path.to_str().unwrap(), "--gt", unlabelled.to_str().unwrap()],
+        "no point scored",
+    );
+
+    // A LAS tile's classification holds ASPRS codes, which a SemanticKITTI checkpoint does not
+    // write: refused, with the mapping --force-schema would make.
     let las = data.join("las/sample_c.las");
     let las_out = dir.path().join("las_pred");
-    let o = gidseg(&[
-        "predict",
-        "--checkpoint",
-        ckpt,
-        "--input",
-        las.to_str().unwrap(),
-        "--out",
-        las_out.to_str().unwrap(),
-    ]);
+    let las_args =
+        ["predict", "--checkpoint", ckpt, "--input", las.to_str().unwrap(), "--out", las_out.to_str().unwrap()];
+    let e = expect_clean_error(&las_args, "the checkpoint's schema semantic-kitti-6 writes ids");
+    assert!(e.contains("--force-schema") && e.contains("ground -> 2 ground, structure -> 6 building"), "{e}");
+    assert!(!las_out.join("sample_c.las").exists());
+    // Mapped by name: a LAS tile out with ASPRS codes (ground 2, building 6, the rest 0), every point kept.
+    let o = gidseg(&[&las_args[..], &["--force-schema"]].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let tile = gidseg_io::read_cloud(&las_out.join("sample_c.las")).unwrap();
     let source = gidseg_io::read_cloud(&las).unwrap();
     assert_eq!(tile.len(), 14408);
     assert!((tile.position(100)[0] - source.position(100)[0]).abs() < 0.01, "coordinates kept");
-    assert!(tile.labels.unwrap().iter().all(|l| six_class_raw_ids().contains(l)));
+    let codes: BTreeSet<u32> = tile.labels.unwrap().into_iter().collect();
+    assert!(codes.is_subset(&[0, 2, 6].into_iter().collect()), "{codes:?}");
 
-    // A folder with files that are no point clouds: each is reported with the reader tried and
-    // skipped, the scan among them is predicted all the same, and the exit code says it failed.
+    // A folder with files that cannot be predicted: each is reported (a file no reader reads with
+    // the reader tried) and skipped, the scan among them is predicted all the same, and the exit
+    // code says it failed.
     let mixed = dir.path().join("mixed");
     std::fs::create_dir_all(&mixed).unwrap();
     std::fs::write(mixed.join("notes.txt"), "some notes here\n").unwrap();
@@ -131,7 +146,8 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     assert!(!o.status.success(), "two of three inputs failed: {stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(stderr.contains("bad.ply: read as PLY: not a PLY file"), "{stderr}");
-    assert!(stderr.contains("notes.txt: read as Semantic3D .txt"), "{stderr}");
+    // notes.txt would be read as Semantic3D, whose label ids this checkpoint does not write.
+    assert!(stderr.contains("notes.txt: the checkpoint's schema semantic-kitti-6 writes ids"), "{stderr}");
     assert!(stderr.contains("2 of 3 inputs could not be predicted"), "{stderr}");
     assert_eq!(gidseg_io::kitti::read_label_file(&mixed_out.join("000002.label")).unwrap().len(), 124478);
     let report: serde_json::Value =

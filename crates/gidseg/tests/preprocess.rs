@@ -50,6 +50,14 @@ fn a_root_that_cannot_be_read_says_so_once_with_a_hint() {
         &["preprocess", "--dataset", "las", "--root", scan.to_str().unwrap(), "--out", out],
         "not a las file",
     );
+    // A file no reader reads is skipped and reported with the reader tried.
+    let notes = tempfile::tempdir().unwrap();
+    std::fs::write(notes.path().join("notes.txt"), "some notes here\n").unwrap();
+    let run =
+        gidseg(&["preprocess", "--dataset", "semantic3d", "--root", notes.path().to_str().unwrap(), "--out", out]);
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(!run.status.success());
+    assert!(text.contains("notes.txt: read as Semantic3D .txt (x y z intensity r g b): line 1"), "{text}");
     // A missing config: the OS error once.
     let e = expect_clean_error(
         &["preprocess", "--dataset", "las", "--root", las_dir, "--config", "/nonexistent/run.toml", "--out", out],

@@ -248,6 +248,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         sequences: Some(test_seqs.clone()),
         schema: None,
         force: false,
+        force_schema: false,
         crop_radius: None,
         passes: PREDICT_PASSES,
         seed: 0,

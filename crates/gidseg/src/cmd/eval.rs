@@ -1,6 +1,6 @@
 //! `gidseg eval`: predicted labels against ground truth, scored as the official SemanticKITTI evaluator does.
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use gidseg_eval::files::{evaluate_scans, match_scans};
 use gidseg_io::LabelSchema;
 use std::path::PathBuf;
@@ -16,8 +16,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub gt: PathBuf,
     /// Label schema both sides are mapped with: semantic-kitti, semantic-kitti-6, semantic3d, asprs, or a
-    /// schema YAML path. Default: from the ground truth's format (semantic-kitti for .label, asprs for
-    /// LAS/LAZ, semantic3d for .labels).
+    /// schema YAML path. Default: the schema of the checkpoint that wrote the predictions (from the
+    /// predict_report.json of their folder), else from the ground truth's format (semantic-kitti for
+    /// .label, asprs for LAS/LAZ, semantic3d for .labels).
     #[arg(long)]
     pub schema: Option<String>,
     /// Sequences of a dataset root to score, comma-separated (default: every sequence with labels/).
@@ -30,10 +31,14 @@ pub struct EvalArgs {
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let scans = match_scans(&args.pred, &args.gt, args.sequences.as_deref())?;
-    let schema_name = match &args.schema {
-        Some(name) => name.clone(),
+    let schema_name = match (&args.schema, super::predict::prediction_schema(&args.pred)) {
+        (Some(name), _) => name.clone(),
+        (None, Some((name, report))) => {
+            tracing::info!("schema {name}, from {}", report.display());
+            name
+        }
         // match_scans never returns an empty list; the fallback only keeps this free of a panic.
-        None => match scans.first() {
+        (None, None) => match scans.first() {
             Some(first) => first.gt.label_format()?.default_schema().to_string(),
             None => "semantic-kitti".to_string(),
         },
@@ -41,6 +46,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let schema = LabelSchema::load(&schema_name)?;
     tracing::info!("scoring {} scans with schema {}", scans.len(), schema.name);
     let report = evaluate_scans(&scans, &schema)?;
+    if report.scored == 0 {
+        bail!(
+            "{}: no point scored: all {} points of the ground truth are of classes schema {} ignores, or predicted \
+             as one; check --schema",
+            args.gt.display(),
+            report.points,
+            schema.name
+        );
+    }
     if args.json {
         println!("{}", serde_json::to_string(&report).context("writing the report as JSON")?);
     } else {

@@ -228,6 +228,7 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             sequences: scan.is_none().then(|| vec![seq.id.clone()]),
             schema: None,
             force: false,
+            force_schema: false,
             crop_radius: None,
             passes: args.passes,
             seed: 0,

@@ -3,6 +3,8 @@
 
 use anyhow::{Context, Result, bail};
 use gidseg_geom::units::{Dataset, Unit, units_for_input};
+use gidseg_io::LabelSchema;
+use gidseg_io::schema::IGNORE;
 use gidseg_model::predict::{Coverage, Predictor, StepTimes};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -10,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime};
 
 /// Output formats of `predict`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum OutFormat {
     /// SemanticKITTI `.label` (uint32 raw ids through learning_map_inv).
     Label,
@@ -67,6 +69,11 @@ pub struct PredictArgs {
     /// Redo scans whose prediction exists and is newer than the checkpoint and the sources.
     #[arg(long)]
     pub force: bool,
+    /// Write into an output format whose label ids differ from the checkpoint's schema (a
+    /// SemanticKITTI model on a LAS tile) by mapping each class by name (unmatched classes: 0).
+    /// Without it such a run is refused.
+    #[arg(long)]
+    pub force_schema: bool,
     /// Crop radius of prediction, metres (default: the training's `accumulate.crop_radius`, beyond
     /// which points take the nearest predicted voxel's class); `inf` sends every point through the
     /// network.
@@ -114,6 +121,8 @@ pub struct ScanReport {
 #[derive(Debug, Clone, Serialize)]
 pub struct PredictReport {
     pub checkpoint: PathBuf,
+    /// The label schema of the checkpoint, which `eval` and `render` read the predictions with.
+    pub schema: String,
     pub coverage: Coverage,
     pub scans: Vec<ScanReport>,
     pub predicted: usize,
@@ -155,6 +164,61 @@ fn default_format(dataset: Dataset) -> OutFormat {
     }
 }
 
+/// The schema whose ids a format's labels are read in; `None` for PLY, whose label property has
+/// no id space of its own (it holds the checkpoint's ids).
+fn id_space(format: OutFormat) -> Option<&'static str> {
+    match format {
+        OutFormat::Label => Some("semantic-kitti"),
+        OutFormat::Labels => Some("semantic3d"),
+        OutFormat::Las => Some("asprs"),
+        OutFormat::Ply => None,
+    }
+}
+
+/// The raw id each of the checkpoint's classes is written as in `format`: `None` for the schema's
+/// own ids (the format reads them as the same labels), else the classes mapped by name into the
+/// format's schema with `force` (a warning says the mapping), or an error that explains.
+fn ids_for(format: OutFormat, schema: &LabelSchema, force: bool, example: &Path) -> Result<Option<Vec<u32>>> {
+    let Some(space) = id_space(format) else { return Ok(None) };
+    let target = LabelSchema::load(space)?;
+    if schema.writes_into(&target) {
+        return Ok(None);
+    }
+    let mapped = schema.map_into(&target);
+    let summary: Vec<String> = schema
+        .classes()
+        .iter()
+        .zip(&mapped)
+        .map(|(c, m)| match m {
+            Some(id) => format!("{} -> {id} {}", c.name, target.raw_name(*id)),
+            None => format!("{} -> 0", c.name),
+        })
+        .collect();
+    if !force {
+        bail!(
+            "{}: the checkpoint's schema {} writes ids that this output's labels (schema {space}) read as other \
+             classes; predict into --format ply, train with schema {space}, or pass --force-schema to map the \
+             classes by name ({})",
+            example.display(),
+            schema.name,
+            summary.join(", ")
+        );
+    }
+    tracing::warn!("--force-schema: {} classes written as {space} ids: {}", schema.name, summary.join(", "));
+    Ok(Some(mapped.into_iter().map(|m| m.unwrap_or(0)).collect()))
+}
+
+/// The schema of the checkpoint that wrote the predictions at `pred` (a file or folder), from the
+/// `predict_report.json` of its output folder (the first found in `pred` and its parents).
+pub fn prediction_schema(pred: &Path) -> Option<(String, PathBuf)> {
+    let start = if pred.is_dir() { Some(pred) } else { pred.parent() };
+    start?.ancestors().take(5).find_map(|dir| {
+        let report = dir.join("predict_report.json");
+        let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).ok()?).ok()?;
+        Some((json.get("schema")?.as_str()?.to_string(), report))
+    })
+}
+
 /// Where a unit's prediction goes under `out`.
 pub fn output_path(out: &Path, unit: &Unit, ext: &str) -> PathBuf {
     match unit.sequence_scan() {
@@ -179,6 +243,30 @@ fn median(mut v: Vec<f64>) -> f64 {
     gidseg_geom::bench::median(&mut v)
 }
 
+/// Predicts one unit and writes its labels (`ids`: the raw id of each class where the output's id
+/// space is not the checkpoint's); returns the prediction and when the write began.
+fn predict_and_write(
+    predictor: &Predictor,
+    unit: &Unit,
+    dataset: Dataset,
+    coverage: Coverage,
+    seed: u64,
+    ids: &Option<Vec<u32>>,
+    output: &Path,
+) -> Result<(gidseg_model::predict::UnitPrediction, Instant)> {
+    let pred = predictor.predict_unit(unit, dataset, coverage, seed)?;
+    let t = Instant::now();
+    let raw = match ids {
+        None => predictor.raw_labels(&pred.classes),
+        Some(ids) => pred.classes.iter().map(|&c| if c == IGNORE { 0 } else { ids[c as usize] }).collect(),
+    };
+    if let Some(dir) = output.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    gidseg_io::write_prediction(output, &pred.cloud, &raw, &predictor.schema)?;
+    Ok((pred, t))
+}
+
 /// Predicts every unit of `args.input`; returns the report (also written to OUT/predict_report.json).
 pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     let start = Instant::now();
@@ -199,6 +287,9 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
         .expect("a valid template"),
     );
     let coverage: Coverage = args.coverage.into();
+    // The label ids each output format gets, decided once a format (before its first network run);
+    // a refused format fails its inputs, the others go on.
+    let mut ids: std::collections::HashMap<OutFormat, Result<Option<Vec<u32>>, String>> = Default::default();
     let mut scans = Vec::with_capacity(units.len());
     let mut failed = Vec::new();
     for (dataset, unit) in &units {
@@ -221,17 +312,18 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
             bar.inc(1);
             continue;
         }
+        let first = !ids.contains_key(&format);
+        let format_ids = ids.entry(format).or_insert_with(|| {
+            ids_for(format, &predictor.schema, args.force_schema, &unit.cloud_path()).map_err(|e| crate::one_line(&e))
+        });
         // One input that cannot be read or written is reported and skipped; the others go on.
-        let outcome =
-            predictor.predict_unit(unit, *dataset, coverage, args.seed).map_err(anyhow::Error::from).and_then(|pred| {
-                let t = Instant::now();
-                let raw = predictor.raw_labels(&pred.classes);
-                if let Some(dir) = output.parent() {
-                    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-                }
-                gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
-                Ok((pred, t))
-            });
+        let outcome = match format_ids {
+            Err(e) if first => Err(anyhow::anyhow!("{e}")),
+            Err(_) => {
+                Err(anyhow::anyhow!("{}: refused as the first input of this format", unit.cloud_path().display()))
+            }
+            Ok(format_ids) => predict_and_write(&predictor, unit, *dataset, coverage, args.seed, format_ids, &output),
+        };
         let (pred, t) = match outcome {
             Ok(done) => done,
             Err(e) => {
@@ -263,6 +355,7 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     let med = |f: fn(&ScanReport) -> f64| median(done.iter().map(|s| f(s)).collect());
     let report = PredictReport {
         checkpoint: args.checkpoint.clone(),
+        schema: predictor.schema.name.clone(),
         coverage,
         predicted: done.len(),
         skipped: scans.len() - done.len(),

@@ -31,7 +31,8 @@ pub struct RenderArgs {
     #[arg(long)]
     pub pred: Option<PathBuf>,
     /// Label schema that names and colours the classes: semantic-kitti, semantic-kitti-6,
-    /// semantic3d, asprs, or a schema YAML path (default: from the labels' format, as `info`).
+    /// semantic3d, asprs, or a schema YAML path (default: with --pred, the schema of the checkpoint
+    /// that wrote it, from its predict_report.json; else from the labels' format, as `info`).
     #[arg(long)]
     pub schema: Option<String>,
     /// The PNG to write (atomically).
@@ -99,6 +100,9 @@ pub struct RenderSummary {
 fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
     if let Some(s) = &args.schema {
         return Ok(s.clone());
+    }
+    if let Some((name, _)) = args.pred.as_deref().and_then(super::predict::prediction_schema) {
+        return Ok(name);
     }
     let from = args.labels.as_deref().or(args.pred.as_deref()).or(own_labels.then_some(args.input.as_path()));
     Ok(match from {
