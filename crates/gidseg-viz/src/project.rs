@@ -59,6 +59,27 @@ pub struct BevView {
     pub half_extent: f64,
     /// Pixels along a side.
     pub pixels: u32,
+    /// Picture pixels a side of each projection pixel (a coarse grid of a sparse tile drawn large).
+    pub scale: u32,
+}
+
+/// The xy bounds of a cloud's finite points in the file's frame; `None` where it has none.
+fn xy_bounds(cloud: &PointCloud) -> Option<([f64; 2], [f64; 2])> {
+    let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for i in (0..cloud.len()).filter(|&i| cloud.is_finite(i)) {
+        let p = cloud.position(i);
+        for a in 0..2 {
+            min[a] = min[a].min(p[a]);
+            max[a] = max[a].max(p[a]);
+        }
+    }
+    (min[0] <= max[0]).then_some((min, max))
+}
+
+/// Whether the sensor (the frame's origin) lies within a cloud's xy bounds: a scan seen from its
+/// sensor, not an airborne tile or a map in world coordinates.
+pub fn holds_sensor(cloud: &PointCloud) -> bool {
+    xy_bounds(cloud).is_some_and(|(min, max)| (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0))
 }
 
 impl BevView {
@@ -67,29 +88,35 @@ impl BevView {
 
     /// A view of `cloud`: around the sensor (the frame's origin) where the cloud's bounds hold it,
     /// `half_extent` (default 40 m) to each side, else around the centre of its bounds, the whole
-    /// cloud in view unless `half_extent` says otherwise.
-    pub fn around(cloud: &PointCloud, half_extent: Option<f64>, pixels: u32) -> BevView {
-        let (mut min, mut max) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for i in 0..cloud.len() {
-            if cloud.is_finite(i) {
-                let p = cloud.position(i);
-                for a in 0..2 {
-                    min[a] = min[a].min(p[a]);
-                    max[a] = max[a].max(p[a]);
-                }
-            }
-        }
-        if min[0] > max[0] || min[0].is_nan() {
-            return BevView { center: [0.0; 2], half_extent: half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT), pixels };
-        }
-        let holds_sensor = (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0);
-        if holds_sensor {
-            return BevView { center: [0.0; 2], half_extent: half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT), pixels };
+    /// cloud in view unless `half_extent` says otherwise. `pixels` a side where given; else 800
+    /// around a sensor, and for a tile as many as put about one point in each pixel of the cloud's
+    /// area (an airborne tile of 10 points a square metre at 0.3 m a pixel), 64 to 2048, each drawn
+    /// as a block large enough for a panel of [`Self::TILE_PANEL`] picture pixels.
+    pub fn around(cloud: &PointCloud, half_extent: Option<f64>, pixels: Option<u32>) -> BevView {
+        let Some((min, max)) = xy_bounds(cloud) else {
+            let half_extent = half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT);
+            return BevView { center: [0.0; 2], half_extent, pixels: pixels.unwrap_or(Self::SENSOR_PIXELS), scale: 1 };
+        };
+        if (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0) {
+            let half_extent = half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT);
+            return BevView { center: [0.0; 2], half_extent, pixels: pixels.unwrap_or(Self::SENSOR_PIXELS), scale: 1 };
         }
         let center = [(min[0] + max[0]) / 2.0, (min[1] + max[1]) / 2.0];
         let half = half_extent.unwrap_or(((max[0] - min[0]).max(max[1] - min[1]) / 2.0 * 1.02).max(1.0));
-        BevView { center, half_extent: half, pixels }
+        let Some(pixels) = pixels else {
+            let area = ((max[0] - min[0]) * (max[1] - min[1])).max(1.0);
+            let spacing = (area / cloud.len().max(1) as f64).sqrt();
+            let pixels = (2.0 * half / spacing).round().clamp(64.0, 2048.0) as u32;
+            // Drawn at least TILE_PANEL picture pixels a side.
+            return BevView { center, half_extent: half, pixels, scale: Self::TILE_PANEL.div_ceil(pixels) };
+        };
+        BevView { center, half_extent: half, pixels, scale: 1 }
     }
+
+    /// Default pixels a side around a sensor.
+    pub const SENSOR_PIXELS: u32 = 800;
+    /// The least picture pixels a side of a tile's panel where the grid follows the point density.
+    pub const TILE_PANEL: u32 = 512;
 
     /// Metres a pixel.
     pub fn resolution(&self) -> f64 {
@@ -152,7 +179,7 @@ impl View {
     pub fn scale(&self) -> (u32, u32) {
         match self {
             View::Range(r) => (r.column_scale.max(1), r.row_scale.max(1)),
-            View::Bev(_) => (1, 1),
+            View::Bev(b) => (b.scale.max(1), b.scale.max(1)),
         }
     }
 
@@ -240,7 +267,7 @@ mod tests {
             intensity: vec![0.0; 3],
             ..Default::default()
         };
-        let bev = BevView { center: [0.0; 2], half_extent: 10.0, pixels: 100 };
+        let bev = BevView { center: [0.0; 2], half_extent: 10.0, pixels: 100, scale: 1 };
         assert_eq!(bev.pixel([1.0, 1.0, 0.0]).map(|p| (p.0, p.1)), Some((55, 45)));
         assert_eq!(View::Bev(bev).project(&cloud).at(55, 45), Some(1));
     }
@@ -252,15 +279,15 @@ mod tests {
             intensity: vec![0.0; 2],
             ..Default::default()
         };
-        assert_eq!(BevView::around(&scan, None, 800).center, [0.0, 0.0]);
-        assert_eq!(BevView::around(&scan, None, 800).half_extent, 40.0);
+        assert_eq!(BevView::around(&scan, None, Some(800)).center, [0.0, 0.0]);
+        assert_eq!(BevView::around(&scan, None, Some(800)).half_extent, 40.0);
         let tile = PointCloud {
             origin: [1000.0, 2000.0, 0.0],
             xyz: vec![[0.0, 0.0, 0.0], [40.0, 20.0, 5.0]],
             intensity: vec![0.0; 2],
             ..Default::default()
         };
-        let v = BevView::around(&tile, None, 800);
+        let v = BevView::around(&tile, None, Some(800));
         assert_eq!(v.center, [1020.0, 2010.0]);
         assert!(v.pixel(tile.position(0)).is_some() && v.pixel(tile.position(1)).is_some());
     }

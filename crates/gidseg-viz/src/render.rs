@@ -1,5 +1,5 @@
 //! Renders of one cloud in a range view or a bird's-eye view: coloured by ground-truth class, by
-//! predicted class, and by error (wrong red, ignored grey), with a legend of the classes present.
+//! predicted class, and by error (wrong violet, ignored grey), with a legend of the classes present.
 //!
 //! With ground truth and a prediction the picture has three panels (ground truth, prediction,
 //! errors); with one of them one panel; with neither one panel of remission. Range-view panels are
@@ -13,8 +13,9 @@ use crate::project::View;
 use gidseg_io::schema::IGNORE;
 use gidseg_io::{LabelSchema, PointCloud};
 
-/// Points whose prediction differs from their ground truth.
-pub const WRONG: [u8; 3] = [255, 0, 0];
+/// Points whose prediction differs from their ground truth: violet, far from every colour a
+/// built-in schema gives a class (red is SemanticKITTI's person, the paper's human).
+pub const WRONG: [u8; 3] = [170, 0, 255];
 /// Points whose ground truth and prediction agree.
 pub const CORRECT: [u8; 3] = [0, 190, 100];
 /// Points of an ignored class (unlabelled, outlier) on either side.

@@ -118,7 +118,7 @@ fn range_view_has_three_panels_with_the_class_of_each_known_point() {
 fn bev_panels_stand_side_by_side_and_show_the_highest_point() {
     let schema = LabelSchema::load("semantic-kitti-6").unwrap();
     let (cloud, truth, pred) = scene();
-    let view = View::Bev(BevView::around(&cloud, None, 800));
+    let view = View::Bev(BevView::around(&cloud, None, Some(800)));
     let scene = Scene { cloud: &cloud, truth: Some(&truth), pred: Some(&pred), schema: &schema, title: "bev".into() };
     let r = render(&scene, &view).unwrap();
     assert_eq!(r.panels.len(), 3);
@@ -193,7 +193,7 @@ fn a_render_saves_as_a_png_of_its_size() {
     assert_eq!(std::fs::read_dir(path.parent().unwrap()).unwrap().count(), 1);
     if let Some(keep) = std::env::var_os("GIDSEG_VIZ_SAMPLES") {
         r.canvas.save_png(&std::path::Path::new(&keep).join("render-range.png")).unwrap();
-        let bev = View::Bev(BevView::around(&cloud, Some(20.0), 400));
+        let bev = View::Bev(BevView::around(&cloud, Some(20.0), Some(400)));
         let s = Scene { cloud: &cloud, truth: Some(&truth), pred: Some(&pred), schema: &schema, title: "bev".into() };
         render(&s, &bev).unwrap().canvas.save_png(&std::path::Path::new(&keep).join("render-bev.png")).unwrap();
     }

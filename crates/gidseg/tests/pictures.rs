@@ -76,7 +76,7 @@ fn render_draws_the_three_panels_the_library_draws_and_refuses_bad_labels() {
     let mut bev = args.to_vec();
     bev.extend(["--view", "bev", "--out", s(&bev_out)]);
     assert!(gidseg(&bev).status.success());
-    let view = View::Bev(BevView::around(&cloud, None, 800));
+    let view = View::Bev(BevView::around(&cloud, None, Some(800)));
     let title = format!("000000.bin: {}, schema semantic-kitti-6", view.describe());
     let scene = Scene { cloud: &cloud, truth: Some(&truth), pred: Some(&predicted), schema: &schema, title };
     assert_eq!(Canvas::read_png(&bev_out).unwrap(), render(&scene, &view).unwrap().canvas);
@@ -206,4 +206,48 @@ fn curves_confusion_and_tsne_of_a_trained_run() {
 fn cmd_title(report: &gidseg_eval::EvalReport) -> String {
     let schema = report.schema.as_deref().map(|s| format!(", schema {s}")).unwrap_or_default();
     format!("Confusion matrix, {} scan{}{schema}", report.scans, if report.scans == 1 { "" } else { "s" })
+}
+
+#[test]
+fn an_airborne_tile_is_drawn_from_above_and_a_prediction_alone_is_titled_prediction() {
+    let Some(data) = fixtures() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let tile = data.join("las/ign/test_data_77055_627760_LA93_IGN69.laz");
+    // No sensor at the origin: the bird's-eye view by default, its grid following the point density.
+    let png = dir.path().join("tile.png");
+    let o = gidseg(&["render", "--input", s(&tile), "--out", s(&png)]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("bird's-eye view of 60,653 points"), "{stdout}");
+    let filled: f64 = stdout.split(" pixels filled (").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    assert!(filled > 40.0, "{stdout}");
+    assert!(o.stderr.is_empty(), "no warning for a well filled picture");
+    let img = Canvas::read_png(&png).unwrap();
+    assert!(img.width() >= 512 && img.height() >= 512, "{} x {}", img.width(), img.height());
+    // The range view, asked for, draws next to nothing and says so.
+    let o = gidseg(&["render", "--input", s(&tile), "--view", "range", "--out", s(&dir.path().join("r.png"))]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && stderr.contains("warning:") && stderr.contains("--view bev"), "{stderr}");
+    // A cloud that gidseg predict wrote (its report beside it) shown alone is the prediction.
+    let pred = dir.path().join("pred");
+    std::fs::create_dir_all(&pred).unwrap();
+    std::fs::copy(data.join("las/sample_c.las"), pred.join("sample_c.las")).unwrap();
+    std::fs::write(pred.join("predict_report.json"), r#"{"schema": "asprs"}"#).unwrap();
+    let o = gidseg(&["render", "--input", s(&pred.join("sample_c.las")), "--out", s(&dir.path().join("p.png"))]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success() && stdout.contains("panels: prediction;"), "{stdout}");
+    // The same file outside a prediction folder is ground truth.
+    let o = gidseg(&["render", "--input", s(&data.join("las/sample_c.las")), "--out", s(&dir.path().join("g.png"))]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("panels: ground truth;"));
+}
+
+#[test]
+fn wrong_points_have_a_colour_no_class_of_a_builtin_schema_has() {
+    for name in LabelSchema::builtin_names() {
+        let schema = LabelSchema::load(name).unwrap();
+        for c in schema.classes() {
+            let d: f64 = c.rgb.iter().zip(WRONG).map(|(&a, b)| (a as f64 - b as f64).powi(2)).sum::<f64>().sqrt();
+            assert!(d > 60.0, "{name}: class {} ({:?}) looks like the errors' wrong ({WRONG:?})", c.name, c.rgb);
+        }
+    }
 }

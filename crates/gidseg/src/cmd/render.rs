@@ -38,9 +38,10 @@ pub struct RenderArgs {
     /// The PNG to write (atomically).
     #[arg(long)]
     pub out: PathBuf,
-    /// Range view or bird's-eye view.
-    #[arg(long, value_enum, default_value = "range")]
-    pub view: ViewArg,
+    /// Range view or bird's-eye view (default: the range view for a scan seen from its sensor, the
+    /// bird's-eye view for a tile or map without the sensor in it, such as an airborne LAS tile).
+    #[arg(long, value_enum)]
+    pub view: Option<ViewArg>,
     /// Range view: beams (rows of the projection).
     #[arg(long, default_value_t = 64)]
     pub beams: u32,
@@ -60,9 +61,10 @@ pub struct RenderArgs {
     /// scan, the whole cloud for a tile without the sensor in it).
     #[arg(long)]
     pub extent: Option<f64>,
-    /// Bird's-eye view: pixels a side of each panel.
-    #[arg(long, default_value_t = 800)]
-    pub pixels: u32,
+    /// Bird's-eye view: pixels a side of each panel (default: 800 around a sensor; for a tile, about
+    /// one point a pixel, 256 to 2048).
+    #[arg(long)]
+    pub pixels: Option<u32>,
 }
 
 impl RenderArgs {
@@ -74,14 +76,14 @@ impl RenderArgs {
             pred: None,
             schema: None,
             out: out.to_path_buf(),
-            view,
+            view: Some(view),
             beams: 64,
             columns: 2048,
             fov_up: 3.0,
             fov_down: -25.0,
             row_scale: 4,
             extent: None,
-            pixels: 800,
+            pixels: None,
         }
     }
 }
@@ -95,13 +97,15 @@ pub struct RenderSummary {
     pub grid: (u32, u32),
     pub panels: Vec<String>,
     pub classes: Vec<String>,
+    pub view: ViewArg,
 }
 
 fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
     if let Some(s) = &args.schema {
         return Ok(s.clone());
     }
-    if let Some((name, _)) = args.pred.as_deref().and_then(super::predict::prediction_schema) {
+    let prediction = args.pred.as_deref().or(input_is_prediction(args, own_labels).then_some(args.input.as_path()));
+    if let Some((name, _)) = prediction.and_then(super::predict::prediction_schema) {
         return Ok(name);
     }
     let from = args.labels.as_deref().or(args.pred.as_deref()).or(own_labels.then_some(args.input.as_path()));
@@ -111,8 +115,14 @@ fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
     })
 }
 
+/// The view asked for, else the range view for a scan seen from its sensor and the bird's-eye view
+/// for a tile or map without the sensor in it.
+fn view_kind(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> ViewArg {
+    args.view.unwrap_or(if gidseg_viz::project::holds_sensor(cloud) { ViewArg::Range } else { ViewArg::Bev })
+}
+
 fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
-    Ok(match args.view {
+    Ok(match view_kind(args, cloud) {
         ViewArg::Range => {
             if args.beams == 0 || args.columns == 0 || args.beams > 1024 || args.columns > 16384 {
                 bail!("--beams must be 1..1024 and --columns 1..16384, not {} and {}", args.beams, args.columns);
@@ -138,8 +148,8 @@ fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
             })
         }
         ViewArg::Bev => {
-            if !(16..=8192).contains(&args.pixels) {
-                bail!("--pixels must be 16..8192, not {}", args.pixels);
+            if let Some(p) = args.pixels.filter(|p| !(16..=8192).contains(p)) {
+                bail!("--pixels must be 16..8192, not {p}");
             }
             if let Some(e) = args.extent.filter(|e| !(e.is_finite() && *e > 0.0)) {
                 bail!("--extent must be a positive number of metres, not {e}");
@@ -149,18 +159,27 @@ fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
     })
 }
 
+/// Whether the input cloud is itself a prediction (a LAS / PLY that `gidseg predict` wrote, with
+/// its predict_report.json beside it) shown alone: its labels are then the prediction.
+fn input_is_prediction(args: &RenderArgs, own_labels: bool) -> bool {
+    own_labels && args.pred.is_none() && super::predict::prediction_schema(&args.input).is_some()
+}
+
 /// Reads the inputs, draws, writes the PNG.
 pub fn render_picture(args: &RenderArgs) -> Result<RenderSummary> {
     let cloud = gidseg_io::read_cloud(&args.input)?;
     let own_labels = args.labels.is_none() && cloud.labels.is_some();
     let schema = LabelSchema::load(&schema_name(args, own_labels)?)?;
-    let truth = match (&args.labels, own_labels) {
+    let own = || labels::classes(&schema, &args.input, cloud.labels.as_deref().unwrap_or_default());
+    let as_prediction = input_is_prediction(args, own_labels);
+    let truth = match (&args.labels, own_labels && !as_prediction) {
         (Some(path), _) => Some(labels::read_classes(&schema, path, cloud.len())?),
-        (None, true) => Some(labels::classes(&schema, &args.input, cloud.labels.as_deref().unwrap_or_default())?),
+        (None, true) => Some(own()?),
         (None, false) => None,
     };
     let pred = match &args.pred {
         Some(path) => Some(labels::read_classes(&schema, path, cloud.len())?),
+        None if as_prediction => Some(own()?),
         None => None,
     };
     let view = view_of(args, &cloud)?;
@@ -181,16 +200,18 @@ pub fn render_picture(args: &RenderArgs) -> Result<RenderSummary> {
         grid: view.grid(),
         panels: r.panels.iter().map(|p| p.title.clone()).collect(),
         classes: r.classes.iter().map(|&c| schema.classes()[c as usize].name.clone()).collect(),
+        view: view_kind(args, &cloud),
     })
 }
 
 pub fn run(args: RenderArgs) -> Result<()> {
     let s = render_picture(&args)?;
-    let view = match args.view {
+    let view = match s.view {
         ViewArg::Range => "range view",
         ViewArg::Bev => "bird's-eye view",
     };
     let total = s.grid.0 as usize * s.grid.1 as usize;
+    let share = s.filled as f64 / total.max(1) as f64;
     println!(
         "wrote {} ({} x {}): {view} of {} points, {} of {} x {} pixels filled ({:.1} %); panels: {}; classes: {}",
         args.out.display(),
@@ -204,5 +225,15 @@ pub fn run(args: RenderArgs) -> Result<()> {
         s.panels.join(" | "),
         if s.classes.is_empty() { "none (coloured by remission)".to_string() } else { s.classes.join(", ") },
     );
+    if share < NEARLY_EMPTY {
+        let other = match s.view {
+            ViewArg::Range => "--view bev (a cloud not seen from one spinning sensor at the origin)",
+            ViewArg::Bev => "a smaller --pixels or another --extent",
+        };
+        eprintln!("warning: {}: only {:.2} % of the pixels are drawn; try {other}", args.out.display(), 100.0 * share);
+    }
     Ok(())
 }
+
+/// Below this share of filled pixels a picture shows next to nothing, and the run says so.
+const NEARLY_EMPTY: f64 = 0.01;
