@@ -71,7 +71,7 @@ fn main() -> std::process::ExitCode {
         // SAFETY: setting an option is a plain store inside mimalloc, valid at any time.
         unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
     }
-    let cli = Cli::parse();
+    let cli = Cli::try_parse().unwrap_or_else(|e| exit_with_hint(e));
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(&cli.log));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
@@ -113,4 +113,43 @@ fn one_line(e: &anyhow::Error) -> String {
         line.push_str(&text);
     }
     line
+}
+
+/// Exits as clap does for a bad command line; where an unknown flag names a config key
+/// (`--epochs` is `train.epochs`), the message says so.
+fn exit_with_hint(e: clap::Error) -> ! {
+    if e.kind() == clap::error::ErrorKind::UnknownArgument
+        && let Some(clap::error::ContextValue::String(arg)) = e.get(clap::error::ContextKind::InvalidArg)
+        && let Some(keys) = config_keys_named(arg)
+    {
+        let _ = e.print();
+        eprintln!(
+            "\nnote: {arg} is no flag, but {} of the run config: set it in the file given with --config \
+             (docs/configuration.md lists the keys)",
+            if keys.len() == 1 { format!("{} is a key", keys[0]) } else { format!("{} are keys", keys.join(" and ")) }
+        );
+        std::process::exit(2);
+    }
+    e.exit()
+}
+
+/// The run-config keys (`train.epochs`) whose last part is what flag `--arg` names, if any.
+fn config_keys_named(arg: &str) -> Option<Vec<String>> {
+    let name = arg.strip_prefix("--")?.split('=').next()?.replace('-', "_");
+    fn walk(at: &str, v: &serde_json::Value, name: &str, found: &mut Vec<String>) {
+        if let serde_json::Value::Object(m) = v {
+            for (k, v) in m {
+                let key = if at.is_empty() { k.clone() } else { format!("{at}.{k}") };
+                if k == name {
+                    found.push(format!("`{key}`"));
+                }
+                walk(&key, v, name, found);
+            }
+        }
+    }
+    let mut cfg = gidseg_model::run::RunConfig::default();
+    cfg.resolve();
+    let mut found = Vec::new();
+    walk("", &cfg.to_json(), &name, &mut found);
+    (!found.is_empty()).then_some(found)
 }

@@ -64,3 +64,57 @@ fn preprocess_then_train_writes_a_run_folder_and_resumes() {
         "other preprocessing settings",
     );
 }
+
+#[test]
+fn training_says_what_it_cannot_do_and_why() {
+    let Some(data) = fixtures() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let quick = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../configs/quick.toml")).unwrap();
+    // The 19 SemanticKITTI classes, scan 000001 validating: most classes have no voxel there.
+    let config = dir.path().join("nineteen.toml");
+    std::fs::write(
+        &config,
+        quick
+            .replace("schema = \"semantic-kitti-6\"", "schema = \"semantic-kitti\"")
+            .replace("val_every = 0", "val = [\"00/000001\"]")
+            .replace("epochs = 4", "epochs = 1"),
+    )
+    .unwrap();
+    let (config, cache) = (config.to_str().unwrap(), dir.path().join("cache"));
+    let root = data.join("semantickitti");
+    let pre = gidseg(&[
+        "preprocess",
+        "--dataset",
+        "semantic-kitti",
+        "--root",
+        root.to_str().unwrap(),
+        "--config",
+        config,
+        "--out",
+        cache.to_str().unwrap(),
+    ]);
+    assert!(pre.status.success(), "{}", String::from_utf8_lossy(&pre.stderr));
+    let out =
+        gidseg(&["train", "--config", config, "--cache", cache.to_str().unwrap(), "--out", s(&dir.path().join("run"))]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let line = stderr.lines().find(|l| l.starts_with("validation cannot score ")).unwrap_or_else(|| panic!("{stderr}"));
+    assert!(line.contains("bicycle") && !line.contains("car,") && !line.contains("road"), "{line}");
+    // A config whose [preprocess] differs from the cache's: the error names each setting that differs.
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, std::fs::read_to_string(config).unwrap().replace("n_v = 1024", "n_v = 2048")).unwrap();
+    let e = expect_clean_error(
+        &["train", "--config", s(&other), "--cache", cache.to_str().unwrap(), "--out", s(&dir.path().join("run2"))],
+        "preprocess.sample.n_v: cache 1024, config 2048",
+    );
+    assert_eq!(e.matches(": cache ").count(), 1, "only n_v differs: {e}");
+    // A config key given as a flag: the usage error points at the key.
+    let o = gidseg(&["train", "--epochs", "3", "--cache", "c", "--out", "o"]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr.contains("--epochs is no flag, but `train.epochs` is a key of the run config"), "{stderr}");
+}
+
+fn s(p: &std::path::Path) -> &str {
+    p.to_str().unwrap()
+}

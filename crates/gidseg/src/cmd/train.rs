@@ -34,10 +34,16 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     let manifest = Manifest::read(cache)
         .with_context(|| format!("{}: no readable manifest.json (run gidseg preprocess first)", cache.display()))?;
     if manifest.config_hash != cfg.preprocess.hash() {
+        let differ = differences(
+            "preprocess",
+            &serde_json::to_value(&manifest.config)?,
+            &serde_json::to_value(&cfg.preprocess)?,
+        );
         bail!(
-            "{}: the cache was made with other preprocessing settings than this config's [preprocess]; \
+            "{}: the cache was made with other preprocessing settings than this config's [preprocess] ({}); \
              run `gidseg preprocess --config` with the same config into a new cache",
-            cache.display()
+            cache.display(),
+            if differ.is_empty() { "the cache format differs".to_string() } else { differ.join(", ") }
         );
     }
     let mut entries = Vec::new();
@@ -72,6 +78,34 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
         bail!("{}: every entry is in the validation split; nothing to train on", cache.display());
     }
     Ok((train_set, val_set, schema))
+}
+
+/// The keys whose values differ between two JSON trees, as `key: cache A, config B`.
+fn differences(at: &str, cache: &serde_json::Value, config: &serde_json::Value) -> Vec<String> {
+    match (cache, config) {
+        (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            let null = serde_json::Value::Null;
+            keys.into_iter()
+                .flat_map(|k| differences(&format!("{at}.{k}"), a.get(k).unwrap_or(&null), b.get(k).unwrap_or(&null)))
+                .collect()
+        }
+        (a, b) if a != b => vec![format!("{at}: cache {a}, config {b}")],
+        _ => Vec::new(),
+    }
+}
+
+/// The classes of `names` that no voxel of the validation scans holds: their IoU cannot be scored.
+fn unscored_classes<'a>(val: &[Entry], names: &[&'a str]) -> Vec<&'a str> {
+    let mut seen = vec![false; names.len()];
+    for e in val {
+        for &l in &e.scan.labels {
+            if let Some(s) = seen.get_mut(l as usize) {
+                *s = true;
+            }
+        }
+    }
+    names.iter().zip(seen).filter(|(_, s)| !s).map(|(n, _)| *n).collect()
 }
 
 /// The flag Ctrl-C raises, installed once a process (the demo and the experiments train many runs).
@@ -114,6 +148,13 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
         val_set.len(),
         schema.class_names().join(", ")
     );
+    let unscored = unscored_classes(&val_set, &schema.class_names());
+    if !val_set.is_empty() && !unscored.is_empty() {
+        eprintln!(
+            "validation cannot score {}: no voxel of the validation entries is of these classes",
+            unscored.join(", ")
+        );
+    }
     let stop = interrupt_flag()?;
     stop.store(false, Ordering::SeqCst);
     let setup = cfg.train_setup(&schema.class_names(), &args.out, args.resume);
