@@ -157,21 +157,22 @@ pub fn sparse_annotation(classes: &[u16], cfg: &Config, scan: &str) -> Vec<u16> 
 }
 
 /// Maps a scan's raw labels to classes (errors name `label_path`) and picks its annotation: the
-/// user's sparse file where configured, else the seeded ratio sample.
+/// user's sparse file where configured (whether or not the scan has dense labels), else the
+/// seeded ratio sample; none at all where `annotate` is false (prediction).
 fn classes_and_sparse(
     raw: Option<&[u32]>,
     n: usize,
     label_path: &Path,
     schema: &LabelSchema,
     cfg: &Config,
-    dataset: Dataset,
-    id: &str,
+    (dataset, id, annotate): (Dataset, &str, bool),
 ) -> Result<(Vec<u16>, Vec<u16>)> {
     let classes = match raw {
         Some(raw) => schema.map_labels(label_path, raw)?,
         None => vec![IGNORE; n],
     };
     let sparse = match user_sparse_path(cfg, dataset, id) {
+        _ if !annotate => vec![IGNORE; n],
         Some(p) => read_sparse_file(&p, n, schema)?,
         None if raw.is_some() => crate::prepare::sparse_annotation(&classes, cfg, id),
         None => vec![IGNORE; n],
@@ -255,7 +256,8 @@ pub fn prepare_unit(
             for (name, &n) in map.scans.iter().zip(&map.scan_points) {
                 let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
                 let scan_id = format!("{}/{name}", seq.id);
-                let (c, s) = classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id)?;
+                let (c, s) =
+                    classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, (dataset, &scan_id, with_labels))?;
                 if at == 0 {
                     annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
                 }
@@ -267,7 +269,7 @@ pub fn prepare_unit(
             let local = LocalMap {
                 cloud: &map.cloud,
                 classes: labelled.then_some(&classes[..]),
-                sparse: labelled.then_some(&sparse[..]),
+                sparse: Some(&sparse[..]),
                 center_points: map.center_points,
             };
             let scan = prepare(&local, cfg, &unit.id)?;
@@ -284,13 +286,19 @@ pub fn prepare_unit(
         UnitKind::LoneScan { path, labels } => {
             let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
             let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) =
-                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let (classes, sparse) = classes_and_sparse(
+                cloud.labels.as_deref(),
+                cloud.len(),
+                &label_path,
+                schema,
+                cfg,
+                (dataset, &unit.id, with_labels),
+            )?;
             let labelled = cloud.labels.is_some();
             let local = LocalMap {
                 cloud: &cloud,
                 classes: labelled.then_some(&classes[..]),
-                sparse: labelled.then_some(&sparse[..]),
+                sparse: Some(&sparse[..]),
                 center_points: cloud.len(),
             };
             let scan = prepare(&local, cfg, &unit.id)?;
@@ -301,8 +309,14 @@ pub fn prepare_unit(
         UnitKind::File { path, labels } => {
             let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
             let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) =
-                classes_and_sparse(cloud.labels.as_deref(), cloud.len(), &label_path, schema, cfg, dataset, &unit.id)?;
+            let (classes, sparse) = classes_and_sparse(
+                cloud.labels.as_deref(),
+                cloud.len(),
+                &label_path,
+                schema,
+                cfg,
+                (dataset, &unit.id, with_labels),
+            )?;
             let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
             // Tiles are no crop: every point of a tile is kept.
             let mut tile_cfg = cfg.clone();
@@ -316,7 +330,7 @@ pub fn prepare_unit(
                 let local = LocalMap {
                     cloud: &sub,
                     classes: labelled.then_some(&c[..]),
-                    sparse: labelled.then_some(&s[..]),
+                    sparse: Some(&s[..]),
                     center_points: sub.len(),
                 };
                 let name = format!("{}/{}", unit.id, tile.id());

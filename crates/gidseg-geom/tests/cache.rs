@@ -189,3 +189,72 @@ fn an_entry_reads_back_with_consistent_shapes_and_sparse_labels() {
     let sample = entry.sample(&s);
     assert_eq!((sample.points.len(), sample.pim.len(), sample.targets.len()), (64 * 4, 64 * 64, 64));
 }
+
+#[test]
+fn own_sparse_labels_annotate_scans_that_have_no_labels_of_their_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out, mine) = (dir.path().join("data"), dir.path().join("cache"), dir.path().join("mine"));
+    write_dataset(&root);
+    std::fs::remove_dir_all(root.join("sequences/00/labels")).unwrap();
+    // The user's files: every 20th point of each scan annotated with its class, 0 elsewhere.
+    let own = Sequence::new(&mine, "00");
+    for t in 0..3 {
+        let name = format!("{t:06}");
+        let labels = scan(t).labels.unwrap();
+        let sparse: Vec<u32> = labels.iter().enumerate().map(|(i, &l)| if i % 20 == 0 { l } else { 0 }).collect();
+        kitti::write_label_file(&own.label_path(&name), &sparse).unwrap();
+    }
+    let mut cfg = single();
+    cfg.sparse.labels_dir = Some(mine);
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.failed.len()), (3, 0), "{:?}", s.failed);
+    let entry = Entry::read(&out.join("00/000000.safetensors")).unwrap();
+    let targets: Vec<u16> = entry.scan.targets.iter().copied().filter(|&t| t != gidseg_io::schema::IGNORE).collect();
+    // 150 annotated points of three classes (road -> ground, building -> structure, pole -> object).
+    assert!(targets.len() >= 3 && targets.len() <= 150, "{} annotated voxels", targets.len());
+    for class in [0u16, 1, 5] {
+        assert!(targets.contains(&class), "class {class} annotated");
+    }
+    assert!(entry.scan.labels.iter().all(|&l| l == gidseg_io::schema::IGNORE), "no dense labels: nothing to validate");
+    // Prediction with this config needs no sparse file: a scan without one prepares all the same.
+    let new_scan = dir.path().join("new/000009.bin");
+    std::fs::create_dir_all(new_scan.parent().unwrap()).unwrap();
+    kitti::write_scan(&new_scan, &scan(9)).unwrap();
+    let units = units::units_for_input(&new_scan, None, &cfg).unwrap();
+    let schema = gidseg_io::LabelSchema::load("semantic-kitti-6").unwrap();
+    let prepared = gidseg_geom::prepare::prepare_unit(&units[0].1, units[0].0, &cfg, &schema, false).unwrap();
+    assert_eq!(prepared.parts[0].scan.point_voxel.len(), 3000);
+}
+
+#[test]
+fn a_las_tiles_own_partial_classification_is_its_sparse_labels_at_ratio_one() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/las/sample_c.las");
+    if !fixtures.is_file() {
+        eprintln!("skipped: {} is missing", fixtures.display());
+        return;
+    }
+    // A tile labelled by hand in another tool: 1 in 10 points classified, the rest 1 (unclassified).
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out) = (dir.path().join("tiles"), dir.path().join("cache"));
+    std::fs::create_dir_all(&root).unwrap();
+    let mut tile = gidseg_io::read_cloud(&fixtures).unwrap();
+    let labels = tile.labels.as_mut().unwrap();
+    let classified = labels.iter().enumerate().filter(|(i, _)| i % 10 == 0).count();
+    for (i, l) in labels.iter_mut().enumerate() {
+        if i % 10 != 0 {
+            *l = 1;
+        }
+    }
+    gidseg_io::write_cloud(&root.join("hand.las"), &tile).unwrap();
+    let mut cfg = Config::default();
+    cfg.labels.schema = Some("asprs".into());
+    cfg.sparse.ratio = 1.0;
+    let units = units::discover(Dataset::Las, &root, None, &cfg).unwrap();
+    let s = cache::run(&units, Dataset::Las, &cfg, &out, &|_| {}).unwrap();
+    assert_eq!(s.failed.len(), 0, "{:?}", s.failed);
+    let manifest = Manifest::read(&out).unwrap();
+    let annotated: usize =
+        manifest.entries["hand"].files.iter().map(|f| Entry::read(&out.join(f)).unwrap().scan.annotated()).sum();
+    // Every annotated voxel holds a classified point: at most as many as there are, and some.
+    assert!(annotated > 0 && annotated <= classified, "{annotated} annotated voxels for {classified} points");
+}

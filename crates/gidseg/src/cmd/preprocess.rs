@@ -41,7 +41,10 @@ pub struct PreprocessArgs {
     #[arg(long, value_delimiter = ',')]
     pub sequences: Option<Vec<String>>,
     /// Config (TOML): a run config (its `[preprocess]` section, as in configs/) or a bare
-    /// preprocessing config; without it, the paper's defaults.
+    /// preprocessing config; without it, the paper's defaults. Its `sparse` keys choose the
+    /// annotations: `ratio` of each class's labelled points (1.0: every labelled point, as for a
+    /// tile classified by hand), `labels_dir` a folder of your own sparse .label files instead,
+    /// `export = true` writes the annotations used under CACHE/sparse/ (docs/formats.md).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// The cache folder (made if missing).

@@ -64,7 +64,11 @@ pub struct TsneSummary {
 
 /// Features of every voxel of the scan (row-major, `dims` a row) and each voxel's class.
 fn voxel_features(args: &TsneArgs, predictor: &Predictor) -> Result<(Vec<f32>, usize, Vec<u16>, String)> {
-    let cfg = &predictor.config.preprocess;
+    // The voxels' dense classes colour the picture; the training's own sparse label files
+    // (`sparse.labels_dir`) are not needed for it.
+    let mut cfg = predictor.config.preprocess.clone();
+    cfg.sparse.labels_dir = None;
+    let cfg = &cfg;
     let units = units_for_input(&args.input, None, cfg)?;
     let (dataset, unit) = match units.as_slice() {
         [one] => one.clone(),
