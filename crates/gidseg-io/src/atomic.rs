@@ -20,23 +20,34 @@ pub fn write_atomic<F>(path: &Path, fill: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> std::io::Result<()>,
 {
+    try_write_atomic(path, |w| fill(w).map_err(|e| Error::io(path, e)))
+}
+
+/// [`write_atomic`] for a `fill` that can fail with the crate's own errors (a bad source file, say,
+/// named with its position); `fill` maps its own write errors, to `Error::io(path, e)` as a rule.
+pub fn try_write_atomic<F>(path: &Path, fill: F) -> Result<()>
+where
+    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+{
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
     }
     let tmp = temp_path(path);
     let result = (|| {
-        let file = File::create(&tmp)?;
+        let file = File::create(&tmp).map_err(|e| Error::io(path, e))?;
         let mut w = BufWriter::with_capacity(1 << 20, file);
         fill(&mut w)?;
-        w.flush()?;
-        w.get_ref().sync_all()?;
-        std::fs::rename(&tmp, path)
+        let finished: std::io::Result<()> = (|| {
+            w.flush()?;
+            w.get_ref().sync_all()?;
+            std::fs::rename(&tmp, path)
+        })();
+        finished.map_err(|e| Error::io(path, e))
     })();
-    if let Err(e) = result {
+    if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(path, e));
     }
-    Ok(())
+    result
 }
 
 #[cfg(test)]
@@ -63,5 +74,21 @@ mod tests {
         write_atomic(&target, |w| w.write_all(b"old")).unwrap();
         write_atomic(&target, |w| w.write_all(b"new")).unwrap();
         assert_eq!(std::fs::read(&target).unwrap(), b"new");
+    }
+
+    #[test]
+    fn failed_try_write_keeps_its_own_error_and_the_old_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("out.las");
+        write_atomic(&target, |w| w.write_all(b"old")).unwrap();
+        let err = try_write_atomic(&target, |w| {
+            w.write_all(b"partial").map_err(|e| Error::io(&target, e))?;
+            Err(Error::format("source.las", "point 7: bad"))
+        })
+        .unwrap_err()
+        .to_string();
+        assert_eq!(err, "source.las: point 7: bad");
+        assert_eq!(std::fs::read(&target).unwrap(), b"old");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 }

@@ -15,7 +15,7 @@ pub mod schema;
 pub mod semantic3d;
 pub mod transform;
 
-pub use atomic::write_atomic;
+pub use atomic::{try_write_atomic, write_atomic};
 pub use cloud::{PointCloud, instance_id, pack_label, semantic_id};
 pub use error::{Error, Result};
 pub use format::{Format, read_cloud, read_labels, write_cloud, write_labels, write_prediction};
