@@ -123,10 +123,11 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<()> {
     }
 }
 
-/// Writes predicted raw labels of `cloud`'s points in the format `path`'s extension names,
+/// Writes predicted raw labels of `cloud`'s points anew, in the format `path`'s extension names,
 /// atomically: `.label` / `.labels` the labels alone; `.las` / `.laz` the points with the labels as
-/// classification (the input's other LAS fields are not carried); `.ply` the points with a `label`
-/// property and the schema's colour of each label.
+/// classification (no other field of the input is carried); `.ply` the points with a `label` property
+/// and the schema's colour of each label. For an output in its source's own LAS/LAZ format,
+/// [`write_prediction_like`] keeps everything else of the source instead.
 pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema: &crate::LabelSchema) -> Result<()> {
     if labels.len() != cloud.len() {
         return Err(Error::labels(path, format!("{} labels for {} points", labels.len(), cloud.len())));
@@ -143,6 +144,39 @@ pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema:
         }
         other => Err(Error::format(path, format!("predictions are not written as {}", other.name()))),
     }
+}
+
+/// True where a prediction for the cloud file `source` written to `out` can be a copy of `source` with
+/// only its labels changed ([`write_prediction_like`]): both LAS or both LAZ.
+pub fn can_write_like(source: &Path, out: &Path) -> bool {
+    copy_writer(source, out).is_some()
+}
+
+/// A writer of a prediction as a copy of its source: `(source, out, labels)`.
+type CopyWriter = fn(&Path, &Path, &[u32]) -> Result<()>;
+
+/// The writer that copies `source` to `out` with new labels, where the two formats allow one.
+fn copy_writer(source: &Path, out: &Path) -> Option<CopyWriter> {
+    match (Format::detect(source).ok()?, Format::detect(out).ok()?) {
+        (Format::Las { compressed: a }, Format::Las { compressed: b }) if a == b => Some(crate::lasfile::write_like),
+        _ => None,
+    }
+}
+
+/// Writes predicted raw labels for the points of the file `source` to `out`, atomically, as a copy of
+/// `source` with only the labels changed: for LAS/LAZ every byte but each point's classification (the
+/// points of a LAZ decompressed and compressed again). `labels` has one entry a point of `source`, in
+/// its order. Formats
+/// where [`can_write_like`] is false are an error.
+pub fn write_prediction_like(source: &Path, out: &Path, labels: &[u32]) -> Result<()> {
+    let Some(write) = copy_writer(source, out) else {
+        let (from, to) = (Format::detect(source)?, Format::detect(out)?);
+        return Err(Error::format(
+            out,
+            format!("a prediction is not a copy of {} ({}) as {}", source.display(), from.name(), to.name()),
+        ));
+    };
+    write(source, out, labels)
 }
 
 /// Writes labels to a `.label` (uint32) or Semantic3D `.labels` (text) file, atomically.
@@ -185,6 +219,23 @@ mod tests {
         }
         let err = Format::detect(Path::new("a.xyz")).unwrap_err().to_string();
         assert!(err.contains("a.xyz") && err.contains(".ply"), "{err}");
+    }
+
+    #[test]
+    fn predictions_copy_only_into_their_source_s_own_las_laz_or_ply_format() {
+        for (source, out, copy) in [
+            ("a.las", "b.las", true),
+            ("a.laz", "b.LAZ", true),
+            ("a.las", "b.laz", false),
+            ("a.bin", "b.ply", false),
+            ("a.bin", "b.bin", false),
+            ("a.txt", "b.labels", false),
+            ("a.xyz", "b.xyz", false),
+        ] {
+            assert_eq!(can_write_like(Path::new(source), Path::new(out)), copy, "{source} -> {out}");
+        }
+        let err = write_prediction_like(Path::new("a.bin"), Path::new("b.ply"), &[1]).unwrap_err().to_string();
+        assert!(err.contains("b.ply") && err.contains("not a copy of a.bin"), "{err}");
     }
 
     #[test]

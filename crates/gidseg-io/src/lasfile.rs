@@ -5,9 +5,20 @@
 //! classification code becomes the raw label. Coordinates are f64 in the file and f32 in a [`PointCloud`]:
 //! projected coordinates of ~10^6 m keep only ~0.1 m there (a limitation of the cloud type, not of LAS).
 //!
-//! Writing: scale 0.001 (mm, finer than any LiDAR's accuracy) with offsets at the cloud's minimum, one
-//! return a pulse. LAS 1.2 point format 0 (2 with colour) while every label fits the legacy 5-bit
-//! classification, else LAS 1.4 format 6 (7 with colour). `.laz` paths are compressed.
+//! Writing a prediction of a LAS/LAZ file ([`write_like`]) copies the file: header (version, point
+//! format, global encoding, GUID, system identifier, generating software, creation date, point counts,
+//! bounds, scale, offset), VLRs, EVLRs, every point record (extra bytes included) in its order, with only
+//! the classification of each point set to its label: the low 5 bits of byte 15 in formats 0-5 (the
+//! synthetic, key-point and withheld flags kept; a label above 31 is an error there), byte 16 in formats
+//! 6-10 (a label above 255 is an error). A LAS file is byte-identical but for those bytes. A LAZ file's
+//! points are decompressed, set and compressed again with its own laszip VLR and chunk sizes, so the
+//! decompressed records are identical but for the classification; only the compressed data, and the
+//! header's offset to the EVLRs behind it, change.
+//!
+//! Writing a cloud anew ([`write`], for other inputs): scale 0.001 (mm, finer than any LiDAR's accuracy)
+//! with offsets at the cloud's minimum, one return a pulse. LAS 1.2 point format 0 (2 with colour) while
+//! every label fits the legacy 5-bit classification, else LAS 1.4 format 6 (7 with colour). `.laz` paths
+//! are compressed.
 
 use crate::cloud::PointCloud;
 use crate::error::{Error, Result};
@@ -37,10 +48,19 @@ fn is_eof(e: &las::Error) -> bool {
     io.kind() == std::io::ErrorKind::UnexpectedEof
 }
 
+/// What [`preflight`] found in a file's header.
+struct Checked {
+    /// The number of points the header promises.
+    promised: u64,
+    raw: las::raw::Header,
+    /// The laszip VLR of a compressed file.
+    laz: Option<laz::LazVlr>,
+}
+
 /// Fails early where a header's sizes do not fit the file. `las` and `laz` trust them, and allocate from
 /// them: a corrupt 4-byte LAZ chunk count alone makes `laz` ask for 64 GiB and abort the process.
-/// Returns the number of points the header promises.
-fn preflight(path: &Path, file: &mut File, file_len: u64) -> Result<u64> {
+/// Leaves `file` at its start.
+fn preflight(path: &Path, file: &mut File, file_len: u64) -> Result<Checked> {
     if file_len == 0 {
         return Err(Error::format(path, "empty file: not a LAS file"));
     }
@@ -80,6 +100,7 @@ fn preflight(path: &Path, file: &mut File, file_len: u64) -> Result<u64> {
             return Err(eof("extended VLR"));
         }
     }
+    let mut laz = None;
     if compressed {
         // The LAZ data starts with the chunk table's offset; a writer that could not seek back puts it last.
         // The offset is signed: -1 (or anything not past `start`) means "look at the end".
@@ -103,9 +124,10 @@ fn preflight(path: &Path, file: &mut File, file_len: u64) -> Result<u64> {
         if items != record {
             return Err(Error::format(path, format!("corrupt LAZ: items of {items} bytes for {record}-byte points")));
         }
+        laz = Some(vlr);
     }
     file.seek(SeekFrom::Start(0)).map_err(|e| Error::io(path, e))?;
-    Ok(promised)
+    Ok(Checked { promised, raw, laz })
 }
 
 /// The error for a file whose LAS metadata (header, VLRs, EVLRs, LAZ chunk table) cannot be read.
@@ -121,7 +143,7 @@ fn metadata_error(path: &Path, file_len: u64, e: las::Error) -> Error {
 pub fn read(path: &Path) -> Result<PointCloud> {
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
     let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    let promised = preflight(path, &mut file, file_len)?;
+    let promised = preflight(path, &mut file, file_len)?.promised;
     let mut reader =
         Reader::new(BufReader::with_capacity(1 << 20, file)).map_err(|e| metadata_error(path, file_len, e))?;
     let header = reader.header();
@@ -260,6 +282,219 @@ pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u
     writer.write_points(&points).map_err(|e| las_error(path, "writing LAS points", e))?;
     let out = writer.into_inner().map_err(|e| las_error(path, "finishing the LAS file", e))?;
     Ok(out.into_inner())
+}
+
+/// Where a LAS 1.4 header keeps the offset of the first EVLR (u64), and LAS 1.3+ that of the waveform data.
+const START_OF_FIRST_EVLR: usize = 235;
+const START_OF_WAVEFORM: usize = 227;
+
+/// How the classification sits in a file's point records.
+struct ClassByte {
+    record_len: usize,
+    /// Byte offset of the classification in a record: 15 in formats 0-5, 16 in formats 6-10.
+    at: usize,
+    /// Formats 0-5 keep the class in the low 5 bits, the synthetic, key-point and withheld flags above.
+    legacy: bool,
+}
+
+impl ClassByte {
+    /// Checks every label fits the format's classification; the error names the point and, for a
+    /// legacy format, what would hold the code.
+    fn new(source: &Path, out: &Path, raw: &las::raw::Header, format: &PointFormat, labels: &[u32]) -> Result<Self> {
+        let legacy = !format.is_extended;
+        let id = format.to_u8().map_err(|e| las_error(source, "point format", e))?;
+        let class = ClassByte {
+            record_len: usize::from(raw.point_data_record_length),
+            at: if legacy { 15 } else { 16 },
+            legacy,
+        };
+        if class.record_len <= class.at {
+            return Err(Error::format(source, format!("{}-byte point records are too short", class.record_len)));
+        }
+        let max = if legacy { 31 } else { 255 };
+        if let Some((i, l)) = labels.iter().enumerate().find(|(_, l)| **l > max) {
+            let why = if !legacy {
+                "a LAS classification holds 0-255".to_string()
+            } else if raw.version >= las::Version::new(1, 4) {
+                format!(
+                    "point format {id} holds classes 0-31 (5 bits); this LAS 1.4 file could hold codes up to 255 \
+                     only in point formats 6-10, which would rewrite every point record"
+                )
+            } else {
+                format!("point format {id} of LAS {} holds classes 0-31 (5 bits)", raw.version)
+            };
+            return Err(Error::labels(
+                out,
+                format!(
+                    "point {i}: label {l} does not fit {}: {why}; map the labels to codes 0-{max} first",
+                    source.display()
+                ),
+            ));
+        }
+        Ok(class)
+    }
+
+    /// Sets the classification of each record of `records` to its label (checked by [`Self::new`]).
+    fn patch(&self, records: &mut [u8], labels: &[u32]) {
+        for (record, &label) in records.chunks_exact_mut(self.record_len).zip(labels) {
+            let b = &mut record[self.at];
+            *b = if self.legacy { (*b & 0xE0) | label as u8 } else { label as u8 };
+        }
+    }
+}
+
+/// Writes a prediction for the LAS or LAZ file `source` to `out`, atomically: a copy of `source` in
+/// which only each point's classification is its label (see the module doc). Compression follows the
+/// source's header.
+pub fn write_like(source: &Path, out: &Path, labels: &[u32]) -> Result<()> {
+    let mut file = File::open(source).map_err(|e| Error::io(source, e))?;
+    let file_len = file.metadata().map_err(|e| Error::io(source, e))?.len();
+    let checked = preflight(source, &mut file, file_len)?;
+    if labels.len() as u64 != checked.promised {
+        return Err(Error::labels(
+            out,
+            format!("{} labels for the {} points of {}", labels.len(), checked.promised, source.display()),
+        ));
+    }
+    let format =
+        PointFormat::new(checked.raw.point_data_record_format).map_err(|e| las_error(source, "point format", e))?;
+    let class = ClassByte::new(source, out, &checked.raw, &format, labels)?;
+    let start = u64::from(checked.raw.offset_to_point_data);
+    let mut src = BufReader::with_capacity(1 << 20, file);
+    match &checked.laz {
+        None => crate::try_write_atomic(out, |w| {
+            // Header, VLRs, points and whatever follows them (EVLRs) in place, only the classifications set.
+            copy_bytes(source, out, &mut src, w, start, "header and VLRs")?;
+            let mut buf = vec![0u8; BATCH as usize * class.record_len];
+            for (k, batch) in labels.chunks(BATCH as usize).enumerate() {
+                let records = &mut buf[..batch.len() * class.record_len];
+                src.read_exact(records).map_err(|e| {
+                    let done = k as u64 * BATCH;
+                    crate::format::cut_short(source, "points", checked.promised, done, &format!(" ({e})"))
+                })?;
+                class.patch(records, batch);
+                w.write_all(records).map_err(|e| Error::io(out, e))?;
+            }
+            std::io::copy(&mut src, w).map_err(|e| Error::io(out, e))?;
+            Ok(())
+        }),
+        Some(vlr) => copy_laz(source, out, src, &checked, vlr, &class, labels),
+    }
+}
+
+/// Copies `len` bytes of `src` to `w`; a source that ends first is an error naming `what`.
+fn copy_bytes<R: Read, W: Write>(
+    source: &Path,
+    out: &Path,
+    src: &mut R,
+    w: &mut W,
+    len: u64,
+    what: &str,
+) -> Result<()> {
+    let copied = std::io::copy(&mut src.take(len), w).map_err(|e| Error::io(out, e))?;
+    if copied < len {
+        return Err(Error::format(
+            source,
+            format!("file cut short: it ends {copied} bytes into its {len} bytes of {what}"),
+        ));
+    }
+    Ok(())
+}
+
+/// [`write_like`] for a LAZ file: the points decompressed, their classifications set and compressed again
+/// with the source's laszip VLR (its chunk size, or its own chunk sizes where they vary); header, VLRs and
+/// EVLRs verbatim but for the header's offsets past the point data, which move with its new length.
+fn copy_laz(
+    source: &Path,
+    out: &Path,
+    mut src: BufReader<File>,
+    checked: &Checked,
+    vlr: &laz::LazVlr,
+    class: &ClassByte,
+    labels: &[u32],
+) -> Result<()> {
+    let raw = &checked.raw;
+    let (n, start) = (checked.promised, u64::from(raw.offset_to_point_data));
+    let corrupt = |msg: String| Error::format(source, msg);
+    let mut head = Vec::new();
+    copy_bytes(source, out, &mut src, &mut head, start, "header and VLRs")?;
+    // What follows the compressed points: the EVLRs, if any (the waveform data is one of them in LAS 1.4).
+    let evlr = raw.evlr.filter(|e| e.number_of_evlrs > 0 && e.start_of_first_evlr > 0).map(|e| e.start_of_first_evlr);
+    if let Some(at) = evlr.filter(|&at| at < start) {
+        return Err(corrupt(format!(
+            "corrupt header: its EVLRs at byte {at} start before the point data at byte {start}"
+        )));
+    }
+    let waveform = raw.start_of_waveform_data_packet_record.unwrap_or(0);
+    let internal_waveform = raw.global_encoding & 0x2 != 0 && waveform > 0;
+    if internal_waveform && evlr.is_none_or(|at| waveform < at) {
+        return Err(corrupt(format!(
+            "waveform data inside the file (byte {waveform}) outside the EVLRs: not supported in a LAZ copy"
+        )));
+    }
+    // Variable-size chunks are kept as the source has them; fixed-size ones the compressor makes itself.
+    let chunks: Vec<u64> = if vlr.uses_variable_size_chunks() {
+        let table = laz::laszip::ChunkTable::read_from(&mut src, vlr)
+            .map_err(|e| corrupt(format!("corrupt LAZ chunk table: {e}")))?;
+        src.seek(SeekFrom::Start(start)).map_err(|e| Error::io(source, e))?;
+        let sizes: Vec<u64> = table.as_ref().iter().map(|c| c.point_count).collect();
+        let held = sizes.iter().fold(0u64, |a, &b| a.saturating_add(b));
+        if held != n {
+            return Err(corrupt(format!("corrupt LAZ chunk table: its chunks hold {held} points, the header {n}")));
+        }
+        sizes
+    } else {
+        vec![n]
+    };
+    let mut decompressor =
+        laz::LasZipDecompressor::new(&mut src, vlr.clone()).map_err(|e| corrupt(format!("LAZ point data: {e}")))?;
+    crate::try_write_atomic(out, |w| {
+        let io = |e: std::io::Error| Error::io(out, e);
+        w.write_all(&head).map_err(io)?;
+        let mut compressor =
+            laz::LasZipCompressor::new(&mut *w, vlr.clone()).map_err(|e| corrupt(format!("LAZ: {e}")))?;
+        let mut buf = vec![0u8; BATCH as usize * class.record_len];
+        let mut done = 0u64;
+        for (c, &size) in chunks.iter().enumerate() {
+            let end = done + size;
+            while done < end {
+                let k = BATCH.min(end - done) as usize;
+                let records = &mut buf[..k * class.record_len];
+                decompressor.decompress_many(records).map_err(|e| {
+                    if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                        crate::format::cut_short(source, "points", n, done, &format!(" before the data ended ({e})"))
+                    } else {
+                        corrupt(format!("corrupt LAZ point data after {done} of {n} points: {e}"))
+                    }
+                })?;
+                class.patch(records, &labels[done as usize..done as usize + k]);
+                compressor.compress_many(records).map_err(io)?;
+                done += k as u64;
+            }
+            // The last chunk is closed by `done`, which would otherwise add an empty one.
+            if c + 1 < chunks.len() {
+                compressor.finish_current_chunk().map_err(io)?;
+            }
+        }
+        compressor.done().map_err(io)?;
+        drop(compressor);
+        let new_evlr = w.stream_position().map_err(io)?;
+        if let Some(at) = evlr {
+            let src = decompressor.get_mut();
+            src.seek(SeekFrom::Start(at)).map_err(|e| Error::io(source, e))?;
+            std::io::copy(src, w).map_err(io)?;
+            let mut patch = |offset: usize, value: u64| -> std::io::Result<()> {
+                w.seek(SeekFrom::Start(offset as u64))?;
+                w.write_all(&value.to_le_bytes())
+            };
+            patch(START_OF_FIRST_EVLR, new_evlr).map_err(io)?;
+            if internal_waveform {
+                patch(START_OF_WAVEFORM, waveform - at + new_evlr).map_err(io)?;
+            }
+            w.seek(SeekFrom::End(0)).map_err(io)?;
+        }
+        Ok(())
+    })
 }
 
 #[cfg(test)]
@@ -442,7 +677,10 @@ mod tests {
             let dir = tempfile::tempdir().unwrap();
             let p = dir.path().join("fuzz.las");
             std::fs::write(&p, &bytes).unwrap();
-            let _ = read(&p);
+            // What the reader takes, a prediction copy takes without a panic too.
+            if let Ok(cloud) = read(&p) {
+                let _ = write_like(&p, &dir.path().join("copy.las"), &vec![2; cloud.len()]);
+            }
         }
     }
 }

@@ -18,6 +18,8 @@ pub mod transform;
 pub use atomic::{try_write_atomic, write_atomic};
 pub use cloud::{PointCloud, instance_id, pack_label, semantic_id};
 pub use error::{Error, Result};
-pub use format::{Format, read_cloud, read_labels, write_cloud, write_labels, write_prediction};
+pub use format::{
+    Format, can_write_like, read_cloud, read_labels, write_cloud, write_labels, write_prediction, write_prediction_like,
+};
 pub use schema::LabelSchema;
 pub use transform::Transform;

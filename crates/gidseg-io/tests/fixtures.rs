@@ -2,19 +2,10 @@
 //!
 //! Skipped, with a printed reason, only where that folder is missing.
 
+mod common;
+use common::data_dir;
 use gidseg_io::{Format, PointCloud, read_cloud, read_labels};
 use std::collections::BTreeMap;
-use std::path::PathBuf;
-
-fn data_dir() -> Option<PathBuf> {
-    let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"));
-    if dir.is_dir() {
-        Some(dir)
-    } else {
-        eprintln!("skipped: fixture folder {} is missing", dir.display());
-        None
-    }
-}
 
 fn histogram(cloud: &PointCloud) -> BTreeMap<u32, usize> {
     let mut h = BTreeMap::new();

@@ -1,9 +1,11 @@
-//! Read and write rates of the text and PLY formats on a synthetic 2-million-point cloud.
+//! Read and write rates of the text and PLY formats on a synthetic 2-million-point cloud, and of the
+//! LAS/LAZ fixtures (reading, and writing a prediction as a copy or anew).
 //!
 //! Ignored by default (they take a few seconds and only print): run them with
 //! `cargo test -p gidseg-io --release --test timing -- --ignored --nocapture`.
 
-use gidseg_io::{PointCloud, read_cloud, write_cloud};
+mod common;
+use gidseg_io::{LabelSchema, PointCloud, read_cloud, write_cloud, write_prediction, write_prediction_like};
 use std::time::Instant;
 
 fn synthetic(n: usize) -> PointCloud {
@@ -102,5 +104,31 @@ fn laz_fixture_read_rate() {
         rate("gidseg_io::read_cloud (decompression + conversion)", n, || {
             assert_eq!(read_cloud(&path).unwrap().len(), n);
         });
+    }
+}
+
+#[test]
+#[ignore = "timing only: run with --ignored --nocapture"]
+fn prediction_write_rates() {
+    let Some(data) = common::data_dir() else { return };
+    let schema = LabelSchema::load("asprs").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for name in [
+        "las/ign/test_data_77050_627755_LA93_IGN69.laz",
+        "las/las_with_several_extra_byte_bloc.laz",
+        "las/sample_c.las",
+    ] {
+        let path = data.join(name);
+        let cloud = read_cloud(&path).unwrap();
+        let labels: Vec<u32> = cloud.labels.clone().unwrap().iter().map(|&l| l % 32).collect();
+        let out = dir.path().join(path.file_name().unwrap());
+        for _ in 0..3 {
+            rate(&format!("{name}: write_prediction_like (a copy)"), cloud.len(), || {
+                write_prediction_like(&path, &out, &labels).unwrap()
+            });
+            rate(&format!("{name}: write_prediction (anew)"), cloud.len(), || {
+                write_prediction(&out, &cloud, &labels, &schema).unwrap()
+            });
+        }
     }
 }
