@@ -126,7 +126,7 @@ pub fn write_cloud(path: &Path, cloud: &PointCloud) -> Result<()> {
 /// Writes predicted raw labels of `cloud`'s points anew, in the format `path`'s extension names,
 /// atomically: `.label` / `.labels` the labels alone; `.las` / `.laz` the points with the labels as
 /// classification (no other field of the input is carried); `.ply` the points with a `label` property
-/// and the schema's colour of each label. For an output in its source's own LAS/LAZ format,
+/// and the schema's colour of each label. For an output in its source's own LAS/LAZ or PLY format,
 /// [`write_prediction_like`] keeps everything else of the source instead.
 pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema: &crate::LabelSchema) -> Result<()> {
     if labels.len() != cloud.len() {
@@ -147,7 +147,7 @@ pub fn write_prediction(path: &Path, cloud: &PointCloud, labels: &[u32], schema:
 }
 
 /// True where a prediction for the cloud file `source` written to `out` can be a copy of `source` with
-/// only its labels changed ([`write_prediction_like`]): both LAS or both LAZ.
+/// only its labels changed ([`write_prediction_like`]): both LAS, both LAZ, or both PLY.
 pub fn can_write_like(source: &Path, out: &Path) -> bool {
     copy_writer(source, out).is_some()
 }
@@ -159,14 +159,15 @@ type CopyWriter = fn(&Path, &Path, &[u32]) -> Result<()>;
 fn copy_writer(source: &Path, out: &Path) -> Option<CopyWriter> {
     match (Format::detect(source).ok()?, Format::detect(out).ok()?) {
         (Format::Las { compressed: a }, Format::Las { compressed: b }) if a == b => Some(crate::lasfile::write_like),
+        (Format::Ply, Format::Ply) => Some(crate::ply::write_like),
         _ => None,
     }
 }
 
 /// Writes predicted raw labels for the points of the file `source` to `out`, atomically, as a copy of
 /// `source` with only the labels changed: for LAS/LAZ every byte but each point's classification (the
-/// points of a LAZ decompressed and compressed again). `labels` has one entry a point of `source`, in
-/// its order. Formats
+/// points of a LAZ decompressed and compressed again), for PLY every element, property and value with
+/// the label property set or added. `labels` has one entry a point of `source`, in its order. Formats
 /// where [`can_write_like`] is false are an error.
 pub fn write_prediction_like(source: &Path, out: &Path, labels: &[u32]) -> Result<()> {
     let Some(write) = copy_writer(source, out) else {
@@ -226,6 +227,7 @@ mod tests {
         for (source, out, copy) in [
             ("a.las", "b.las", true),
             ("a.laz", "b.LAZ", true),
+            ("a.ply", "b.ply", true),
             ("a.las", "b.laz", false),
             ("a.bin", "b.ply", false),
             ("a.bin", "b.bin", false),

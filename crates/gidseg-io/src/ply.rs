@@ -1,5 +1,6 @@
-//! Stanford PLY point clouds: a streaming reader for ascii, binary_little_endian and binary_big_endian, and a
-//! writer (binary little-endian by default, ascii on request) that CloudCompare and MeshLab open.
+//! Stanford PLY point clouds: a streaming reader for ascii, binary_little_endian and binary_big_endian, a
+//! writer (binary little-endian by default, ascii on request) that CloudCompare and MeshLab open, and a
+//! prediction writer that copies a PLY file with only its vertex labels set ([`write_like`]).
 //!
 //! Read from the `vertex` element: `x y z` (any numeric type), an optional intensity (`intensity`,
 //! `scalar_Intensity` or `reflectance`), an optional label (`label`, `class`, `scalar_Classification` or
@@ -69,6 +70,46 @@ impl Scalar {
         }
     }
 
+    /// The type's name in a header.
+    fn name(self) -> &'static str {
+        match self {
+            Scalar::I8 => "char",
+            Scalar::U8 => "uchar",
+            Scalar::I16 => "short",
+            Scalar::U16 => "ushort",
+            Scalar::I32 => "int",
+            Scalar::U32 => "uint",
+            Scalar::F32 => "float",
+            Scalar::F64 => "double",
+        }
+    }
+
+    /// The bytes of the label `v` as this type (the first `size()` of them), `None` where the type
+    /// cannot hold it exactly.
+    fn encode_label(self, v: u32, big: bool) -> Option<[u8; 8]> {
+        macro_rules! num {
+            ($x:expr) => {{
+                let x = $x;
+                let b = if big { x.to_be_bytes() } else { x.to_le_bytes() };
+                let mut a = [0u8; 8];
+                a[..b.len()].copy_from_slice(&b);
+                Some(a)
+            }};
+        }
+        match self {
+            Scalar::I8 => num!(i8::try_from(v).ok()?),
+            Scalar::U8 => num!(u8::try_from(v).ok()?),
+            Scalar::I16 => num!(i16::try_from(v).ok()?),
+            Scalar::U16 => num!(u16::try_from(v).ok()?),
+            Scalar::I32 => num!(i32::try_from(v).ok()?),
+            Scalar::U32 => num!(v),
+            // Every integer up to 2^24 is a float.
+            Scalar::F32 if v > 1 << 24 => None,
+            Scalar::F32 => num!(v as f32),
+            Scalar::F64 => num!(f64::from(v)),
+        }
+    }
+
     /// Decodes `b` (exactly `size()` bytes); f64 holds every PLY type's values exactly.
     fn decode(self, b: &[u8], big: bool) -> f64 {
         macro_rules! num {
@@ -102,6 +143,8 @@ struct Element {
     name: String,
     count: u64,
     props: Vec<(String, Kind)>,
+    /// Where its declaration ends in the header text: after its last `property` line.
+    end: usize,
 }
 
 #[derive(Debug)]
@@ -110,6 +153,8 @@ struct Header {
     elements: Vec<Element>,
     /// Header lines, so that ascii body errors can give file line numbers.
     lines: usize,
+    /// The header's bytes, `ply` to `end_header` and its newline.
+    text: Vec<u8>,
 }
 
 /// What a vertex property feeds; the discriminant indexes the per-vertex value array.
@@ -150,6 +195,7 @@ fn read_header<R: BufRead>(path: &Path, r: &mut R) -> Result<Header> {
     let mut encoding = None;
     let mut elements: Vec<Element> = Vec::new();
     let (mut raw, mut total, mut line_no) = (Vec::new(), 0usize, 0usize);
+    let mut all = Vec::new();
     loop {
         raw.clear();
         let limit = (MAX_HEADER - total) as u64 + 1;
@@ -163,6 +209,7 @@ fn read_header<R: BufRead>(path: &Path, r: &mut R) -> Result<Header> {
         if total > MAX_HEADER {
             return Err(Error::format(path, format!("PLY header longer than {MAX_HEADER} bytes")));
         }
+        all.extend_from_slice(&raw);
         let text = String::from_utf8_lossy(&raw);
         let words: Vec<&str> = text.split_ascii_whitespace().collect();
         if line_no == 1 {
@@ -184,7 +231,7 @@ fn read_header<R: BufRead>(path: &Path, r: &mut R) -> Result<Header> {
             }
             ["element", name, count] => {
                 let count = count.parse().map_err(|_| bad(line_no, format!("bad element count `{count}`")))?;
-                elements.push(Element { name: name.to_string(), count, props: Vec::new() });
+                elements.push(Element { name: name.to_string(), count, props: Vec::new(), end: total });
             }
             ["property", rest @ ..] => {
                 let scalar = |t: &str| Scalar::parse(t).ok_or_else(|| bad(line_no, format!("unknown type `{t}`")));
@@ -195,13 +242,14 @@ fn read_header<R: BufRead>(path: &Path, r: &mut R) -> Result<Header> {
                 };
                 let el = elements.last_mut().ok_or_else(|| bad(line_no, "property before any element".into()))?;
                 el.props.push((name.to_string(), kind));
+                el.end = total;
             }
             ["end_header"] => break,
             _ => return Err(bad(line_no, format!("cannot read `{}`", show(text.trim().as_bytes())))),
         }
     }
     let encoding = encoding.ok_or_else(|| Error::format(path, "PLY header has no `format` line"))?;
-    Ok(Header { encoding, elements, lines: line_no })
+    Ok(Header { encoding, elements, lines: line_no, text: all })
 }
 
 /// The compiled vertex layout: each property's kind and role, and how to turn raw values into a point.
@@ -446,6 +494,240 @@ fn decode_ascii<R: BufRead>(
     Ok(())
 }
 
+/// Writes a prediction for the PLY file `source` to `out`, atomically: a copy of `source` (its encoding,
+/// comments, `obj_info`, every element and property and every value) in which each vertex's label
+/// property (the first of `label`, `class`, `scalar_Classification`, `scalar_Label`) is its label, or,
+/// where the vertices have none, with a `uint label` property added at the end of the vertex element.
+pub fn write_like(source: &Path, out: &Path, labels: &[u32]) -> Result<()> {
+    let file = File::open(source).map_err(|e| Error::io(source, e))?;
+    let mut r = BufReader::with_capacity(1 << 20, file);
+    let header = read_header(source, &mut r)?;
+    let Some(vi) = header.elements.iter().position(|e| e.name == "vertex") else {
+        return Err(Error::format(source, "PLY header has no `vertex` element"));
+    };
+    let el = &header.elements[vi];
+    if labels.len() as u64 != el.count {
+        return Err(Error::labels(
+            out,
+            format!("{} labels for the {} vertices of {}", labels.len(), el.count, source.display()),
+        ));
+    }
+    let plan = VertexPlan::new(source, el)?;
+    let label_at = plan.props.iter().position(|&(_, role)| role == Role::Label);
+    let (name, kind) =
+        label_at.map_or(("label", Kind::Scalar(Scalar::U32)), |j| (el.props[j].0.as_str(), el.props[j].1));
+    // The plan refuses a list label.
+    let Kind::Scalar(label_type) = kind else {
+        return Err(Error::format(source, format!("PLY vertex property `{name}` is a list, not a number")));
+    };
+    if let Some((i, l)) = labels.iter().enumerate().find(|(_, l)| label_type.encode_label(**l, false).is_none()) {
+        return Err(Error::labels(
+            out,
+            format!(
+                "vertex {i}: label {l} does not fit the `{} {name}` property of {}",
+                label_type.name(),
+                source.display()
+            ),
+        ));
+    }
+    let mut text = header.text.clone();
+    if label_at.is_none() {
+        let eol: &[u8] = if text[..el.end].ends_with(b"\r\n") { b"\r\n" } else { b"\n" };
+        text.splice(el.end..el.end, [b"property uint label".as_slice(), eol].concat());
+    }
+    let body = Body { source, out, header: &header, vi, label_at, label_type };
+    crate::try_write_atomic(out, |w| {
+        w.write_all(&text).map_err(|e| Error::io(out, e))?;
+        match header.encoding {
+            Encoding::Ascii => body.copy_ascii(&mut r, w, labels)?,
+            Encoding::BinaryLittleEndian => body.copy_binary(&mut r, w, labels, false)?,
+            Encoding::BinaryBigEndian => body.copy_binary(&mut r, w, labels, true)?,
+        }
+        // The elements after the vertices, verbatim.
+        std::io::copy(&mut r, w).map_err(|e| Error::io(out, e))?;
+        Ok(())
+    })
+}
+
+/// What [`write_like`] copies the body of a PLY file with.
+struct Body<'a> {
+    source: &'a Path,
+    out: &'a Path,
+    header: &'a Header,
+    /// The vertex element's index.
+    vi: usize,
+    /// The label property's index among the vertex properties; `None`: the label is appended.
+    label_at: Option<usize>,
+    label_type: Scalar,
+}
+
+impl Body<'_> {
+    fn io(&self, e: std::io::Error) -> Error {
+        Error::io(self.out, e)
+    }
+
+    fn copy_binary<R: Read, W: Write>(&self, r: &mut R, w: &mut W, labels: &[u32], big: bool) -> Result<()> {
+        let bad = |e: std::io::Error| Error::format(self.source, format!("PLY body: {e}"));
+        let mut buf = Vec::new();
+        for el in self.header.elements[..self.vi].iter().filter(|e| !e.props.is_empty()) {
+            for i in 0..el.count {
+                buf.clear();
+                for (_, kind) in &el.props {
+                    if !copy_property(r, *kind, big, &mut buf).map_err(bad)? {
+                        let what = format!("`{}` elements", el.name);
+                        return Err(crate::format::cut_short(self.source, &what, el.count, i, ""));
+                    }
+                }
+                w.write_all(&buf).map_err(|e| self.io(e))?;
+            }
+        }
+        let el = &self.header.elements[self.vi];
+        let size = self.label_type.size();
+        for (i, &label) in labels.iter().enumerate() {
+            buf.clear();
+            // Checked by `write_like`: every label fits.
+            let bytes = self.label_type.encode_label(label, big).unwrap_or_default();
+            for (j, (_, kind)) in el.props.iter().enumerate() {
+                let at = buf.len();
+                if !copy_property(r, *kind, big, &mut buf).map_err(bad)? {
+                    return Err(crate::format::cut_short(self.source, "vertices", el.count, i as u64, ""));
+                }
+                if Some(j) == self.label_at {
+                    buf.truncate(at);
+                    buf.extend_from_slice(&bytes[..size]);
+                }
+            }
+            if self.label_at.is_none() {
+                buf.extend_from_slice(&bytes[..size]);
+            }
+            w.write_all(&buf).map_err(|e| self.io(e))?;
+        }
+        Ok(())
+    }
+
+    fn copy_ascii<R: BufRead, W: Write>(&self, r: &mut R, w: &mut W, labels: &[u32]) -> Result<()> {
+        let elements = &self.header.elements;
+        // One element instance a line: the lines before the vertices belong to earlier elements.
+        let before: u64 =
+            elements[..self.vi].iter().filter(|e| !e.props.is_empty()).map(|e| e.count).fold(0, u64::saturating_add);
+        let mut skip = before;
+        let props = &elements[self.vi].props;
+        let (mut line, mut labelled) = (Vec::new(), Vec::new());
+        let (mut line_no, mut done) = (self.header.lines, 0usize);
+        while done < labels.len() {
+            line.clear();
+            let limit = crate::semantic3d::MAX_LINE as u64 + 1;
+            let n = r.by_ref().take(limit).read_until(b'\n', &mut line).map_err(|e| Error::io(self.source, e))?;
+            if n == 0 {
+                break;
+            }
+            line_no += 1;
+            if n as u64 == limit && !line.ends_with(b"\n") {
+                let msg = format!("line {line_no}: longer than {} bytes", crate::semantic3d::MAX_LINE);
+                return Err(Error::format(self.source, msg));
+            }
+            if is_blank(&line) || skip > 0 {
+                skip -= u64::from(!is_blank(&line));
+                w.write_all(&line).map_err(|e| self.io(e))?;
+                continue;
+            }
+            labelled.clear();
+            label_line(&line, props, self.label_at, labels[done], &mut labelled)
+                .map_err(|msg| Error::format(self.source, format!("line {line_no}: PLY vertex {done}: {msg}")))?;
+            w.write_all(&labelled).map_err(|e| self.io(e))?;
+            done += 1;
+        }
+        if skip > 0 {
+            let what = "element lines before the vertices";
+            return Err(crate::format::cut_short(self.source, what, before, before - skip, ""));
+        }
+        if done < labels.len() {
+            return Err(crate::format::cut_short(self.source, "vertices", labels.len() as u64, done as u64, ""));
+        }
+        Ok(())
+    }
+}
+
+/// Appends one binary property's bytes from `r` to `out` (a list with its length); `Ok(false)` when
+/// the file ends first.
+fn copy_property<R: Read>(r: &mut R, kind: Kind, big: bool, out: &mut Vec<u8>) -> std::io::Result<bool> {
+    let mut take = |len: u64, out: &mut Vec<u8>| -> std::io::Result<bool> {
+        Ok(r.by_ref().take(len).read_to_end(out)? as u64 == len)
+    };
+    match kind {
+        Kind::Scalar(t) => take(t.size() as u64, out),
+        Kind::List { count, item } => {
+            let at = out.len();
+            if !take(count.size() as u64, out)? {
+                return Ok(false);
+            }
+            let n = count.decode(&out[at..], big);
+            if n.is_nan() || n < 0.0 {
+                return Err(std::io::Error::new(ErrorKind::InvalidData, format!("list length {n} is negative")));
+            }
+            take((n as u64).saturating_mul(item.size() as u64), out)
+        }
+    }
+}
+
+/// One ascii vertex line with the label set at property `label_at`, or appended after the last value
+/// where that is `None`; everything else (values, spacing, line end) as it was.
+fn label_line(
+    line: &[u8],
+    props: &[(String, Kind)],
+    label_at: Option<usize>,
+    label: u32,
+    out: &mut Vec<u8>,
+) -> std::result::Result<(), String> {
+    let mut pos = 0;
+    let mut next = |what: &str, name: &str| {
+        while line.get(pos).is_some_and(|b| b.is_ascii_whitespace()) {
+            pos += 1;
+        }
+        let start = pos;
+        while line.get(pos).is_some_and(|b| !b.is_ascii_whitespace()) {
+            pos += 1;
+        }
+        if start == pos { Err(format!("missing {what} `{name}`")) } else { Ok((start, pos)) }
+    };
+    let mut label_span = None;
+    for (j, (name, kind)) in props.iter().enumerate() {
+        match kind {
+            Kind::Scalar(_) => {
+                let span = next("property", name)?;
+                if Some(j) == label_at {
+                    label_span = Some(span);
+                }
+            }
+            Kind::List { .. } => {
+                let (a, b) = next("length of list", name)?;
+                let tok = &line[a..b];
+                let n = std::str::from_utf8(tok)
+                    .ok()
+                    .and_then(|t| t.parse::<f64>().ok())
+                    .filter(|n| (0.0..1e9).contains(n))
+                    .ok_or_else(|| format!("list `{name}` length `{}` is not usable", show(tok)))?;
+                for _ in 0..n as u64 {
+                    next("item of list", name)?;
+                }
+            }
+        }
+    }
+    let end = pos;
+    if !is_blank(&line[end..]) {
+        return Err("more values than the header declares".into());
+    }
+    let text = label.to_string();
+    let (a, b) = label_span.unwrap_or((end, end));
+    out.extend_from_slice(&line[..a]);
+    if label_span.is_none() {
+        out.push(b' ');
+    }
+    out.extend_from_slice(text.as_bytes());
+    out.extend_from_slice(&line[b..]);
+    Ok(())
+}
+
 /// Coordinates beyond this (metres) are read relative to an origin, as f32 would lose centimetres.
 const ORIGIN_THRESHOLD: f64 = 1.0e4;
 
@@ -608,13 +890,20 @@ mod tests {
 
     #[test]
     fn reads_foreign_binary_skipping_other_properties_and_elements() {
+        assert_foreign(&parse(&foreign("binary_little_endian", &foreign_binary_body([2.0, 6.0]))).unwrap(), [1.0, 1.0]);
+    }
+
+    /// The little-endian body of [`foreign`] with these two labels.
+    fn foreign_binary_body(labels: [f32; 2]) -> Vec<u8> {
         let mut body = Vec::new();
         body.push(2u8);
         body.extend(0.5f32.to_le_bytes());
         body.extend(1.5f32.to_le_bytes());
         body.extend(7i32.to_le_bytes());
-        for (xyz, tags, label, rgb) in
-            [([1.25f64, 2.5, -3.75], vec![], 2.0f32, [10u8, 20, 30]), ([4.0, 5.0, 6.0], vec![9i32, 8], 6.0, [1, 2, 3])]
+        for ((xyz, tags, rgb), label) in
+            [([1.25f64, 2.5, -3.75], vec![], [10u8, 20, 30]), ([4.0, 5.0, 6.0], vec![9i32, 8], [1, 2, 3])]
+                .into_iter()
+                .zip(labels)
         {
             for v in xyz {
                 body.extend(v.to_le_bytes());
@@ -630,7 +919,110 @@ mod tests {
         }
         // The face element after the vertices is never read: a truncated one is no error.
         body.extend([3u8, 0]);
-        assert_foreign(&parse(&foreign("binary_little_endian", &body)).unwrap(), [1.0, 1.0]);
+        body
+    }
+
+    /// The ascii body of [`foreign`] with these two labels.
+    fn foreign_ascii_body(labels: [&str; 2]) -> Vec<u8> {
+        let [a, b] = labels;
+        format!("2 0.5 1.5 7\n1.25 2.5 -3.75 0.1 0 65535 {a} 10 20 30\n4 5 6 0 3 1 2 3 0  {b}\t1 2 3 \r\n3 0 1 1\n")
+            .into_bytes()
+    }
+
+    fn write_like_bytes(source: &[u8], labels: &[u32]) -> Result<Vec<u8>> {
+        let dir = tempfile::tempdir().unwrap();
+        let (src, out) = (dir.path().join("in.ply"), dir.path().join("out/in.ply"));
+        std::fs::write(&src, source).unwrap();
+        write_like(&src, &out, labels)?;
+        Ok(std::fs::read(&out).unwrap())
+    }
+
+    #[test]
+    fn prediction_copy_sets_the_label_property_and_keeps_every_other_byte() {
+        let source = foreign("ascii", &foreign_ascii_body(["2", "6"]));
+        let got = write_like_bytes(&source, &[7, 40]).unwrap();
+        assert_eq!(
+            String::from_utf8_lossy(&got),
+            String::from_utf8_lossy(&foreign("ascii", &foreign_ascii_body(["7", "40"])))
+        );
+        let source = foreign("binary_little_endian", &foreign_binary_body([2.0, 6.0]));
+        let got = write_like_bytes(&source, &[7, 40]).unwrap();
+        assert!(got == foreign("binary_little_endian", &foreign_binary_body([7.0, 40.0])));
+        let c = parse(&got).unwrap();
+        assert_eq!((c.labels, c.rgb), (Some(vec![7, 40]), Some(vec![[10, 20, 30], [1, 2, 3]])));
+    }
+
+    /// A PLY without a label, with colour, an extra vertex property and a face element after the
+    /// vertices, in `encoding`; with `labels`, as a prediction copy of it must look.
+    fn unlabelled(encoding: Encoding, labels: Option<[u32; 2]>) -> Vec<u8> {
+        let (name, big) = match encoding {
+            Encoding::Ascii => ("ascii", false),
+            Encoding::BinaryLittleEndian => ("binary_little_endian", false),
+            Encoding::BinaryBigEndian => ("binary_big_endian", true),
+        };
+        let mut f = format!(
+            "ply\nformat {name} 1.0\ncomment keep me\nobj_info scanner 7\nelement vertex 2\nproperty float x\n\
+             property float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n\
+             property float quality\n{}element face 1\nproperty list uchar int vertex_indices\nend_header\n",
+            if labels.is_some() { "property uint label\n" } else { "" }
+        )
+        .into_bytes();
+        let vertices = [([1.0f32, 2.0, 3.0], [10u8, 20, 30], 0.5f32), ([4.0, 5.0, 6.0], [40, 50, 60], 0.25)];
+        let f32b = |v: f32| if big { v.to_be_bytes() } else { v.to_le_bytes() };
+        for (i, (xyz, rgb, q)) in vertices.into_iter().enumerate() {
+            let label = labels.map(|l| l[i]);
+            if encoding == Encoding::Ascii {
+                let label = label.map_or(String::new(), |l| format!(" {l}"));
+                f.extend(
+                    format!("{} {} {} {} {} {} {q}{label}\n", xyz[0], xyz[1], xyz[2], rgb[0], rgb[1], rgb[2]).bytes(),
+                );
+            } else {
+                xyz.into_iter().for_each(|v| f.extend(f32b(v)));
+                f.extend(rgb);
+                f.extend(f32b(q));
+                if let Some(l) = label {
+                    f.extend(if big { l.to_be_bytes() } else { l.to_le_bytes() });
+                }
+            }
+        }
+        if encoding == Encoding::Ascii {
+            f.extend(b"3 0 1 0\n");
+        } else {
+            f.push(3);
+            [0i32, 1, 0].into_iter().for_each(|v| f.extend(if big { v.to_be_bytes() } else { v.to_le_bytes() }));
+        }
+        f
+    }
+
+    #[test]
+    fn prediction_copy_adds_a_uint_label_where_the_vertices_have_none() {
+        for enc in ALL {
+            let got = write_like_bytes(&unlabelled(enc, None), &[7, 300]).unwrap();
+            assert!(got == unlabelled(enc, Some([7, 300])), "{enc:?}: {}", String::from_utf8_lossy(&got));
+            let c = parse(&got).unwrap();
+            assert_eq!((c.labels, c.rgb), (Some(vec![7, 300]), Some(vec![[10, 20, 30], [40, 50, 60]])), "{enc:?}");
+        }
+    }
+
+    #[test]
+    fn prediction_copy_errors_name_the_file_and_the_vertex() {
+        let uchar = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n\
+                      property uchar class\nend_header\n1 2 3 4\n5 6 7 8\n";
+        let err = write_like_bytes(uchar, &[3, 256]).unwrap_err().to_string();
+        assert!(
+            err.contains("vertex 1: label 256 does not fit the `uchar class` property") && err.contains("in.ply"),
+            "{err}"
+        );
+        let err = write_like_bytes(uchar, &[3]).unwrap_err().to_string();
+        assert!(err.contains("1 labels for the 2 vertices"), "{err}");
+        let extra = b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n\
+                      end_header\n1 2 3 4\n";
+        let err = write_like_bytes(extra, &[3]).unwrap_err().to_string();
+        assert!(err.contains("line 8: PLY vertex 0: more values"), "{err}");
+        let mut cut = unlabelled(Encoding::BinaryLittleEndian, None);
+        cut.truncate(cut.len() - 20);
+        let err = write_like_bytes(&cut, &[3, 4]).unwrap_err().to_string();
+        assert!(err.contains("in.ply") && err.contains("promises 2 vertices, found only 1"), "{err}");
     }
 
     #[test]
@@ -731,6 +1123,7 @@ mod tests {
             }
             bytes.truncate(cut);
             let _ = parse(&bytes);
+            let _ = write_like_bytes(&bytes, &[1, 2, 3]);
         }
 
         #[test]
