@@ -1,5 +1,6 @@
 //! `gidseg predict` with a checkpoint trained on the real fixture: every output format, skip and
-//! redo, LAS input, the broadcast labelling every point, `bench predict`, clean errors.
+//! redo, LAS/LAZ and PLY inputs copied with the prediction, the broadcast labelling every point,
+//! `bench predict`, clean errors.
 
 mod common;
 use common::*;
@@ -91,24 +92,7 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     let oa = eval["oa"].as_f64().unwrap();
     assert!(oa > 0.3 && oa <= 1.0, "OA {oa}");
 
-    // A LAS tile in, a LAS tile out with the prediction as classification, every point kept.
-    let las = data.join("las/sample_c.las");
-    let las_out = dir.path().join("las_pred");
-    let o = gidseg(&[
-        "predict",
-        "--checkpoint",
-        ckpt,
-        "--input",
-        las.to_str().unwrap(),
-        "--out",
-        las_out.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let tile = gidseg_io::read_cloud(&las_out.join("sample_c.las")).unwrap();
-    let source = gidseg_io::read_cloud(&las).unwrap();
-    assert_eq!(tile.len(), 14408);
-    assert!((tile.position(100)[0] - source.position(100)[0]).abs() < 0.01, "coordinates kept");
-    assert!(tile.labels.unwrap().iter().all(|l| six_class_raw_ids().contains(l)));
+    predictions_in_the_input_format_copy_the_input(&data, dir.path(), ckpt);
 
     // End-to-end timing on the real scan.
     let bench = gidseg_json(&[
@@ -147,4 +131,74 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
         ],
         "bad.safetensors",
     );
+}
+
+fn predict_into(ckpt: &str, input: &Path, out: &Path) -> std::process::Output {
+    gidseg(&["predict", "--checkpoint", ckpt, "--input", input.to_str().unwrap(), "--out", out.to_str().unwrap()])
+}
+
+/// LAS/LAZ and PLY inputs come back as copies of themselves with the predicted labels (the byte-level
+/// checks of every field are `gidseg-io`'s `write_like` tests; here, that `predict` uses the copy).
+fn predictions_in_the_input_format_copy_the_input(data: &Path, dir: &Path, ckpt: &str) {
+    // An IGN LiDAR HD tile (LAS 1.4 point format 8, WKT CRS, NIR) comes back as LAZ with the same header
+    // and VLRs, the same points, the prediction as classification.
+    let tile = data.join("las/ign/test_data_77050_627760_LA93_IGN69.laz");
+    let out = dir.join("laz_pred");
+    let o = predict_into(ckpt, &tile, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let written = out.join("test_data_77050_627760_LA93_IGN69.laz");
+    let (a, b) = (std::fs::read(&tile).unwrap(), std::fs::read(&written).unwrap());
+    let start = u32::from_le_bytes(a[96..100].try_into().unwrap()) as usize;
+    assert!(a[..start] == b[..start], "header and VLRs byte-identical");
+    let (source, copy) = (gidseg_io::read_cloud(&tile).unwrap(), gidseg_io::read_cloud(&written).unwrap());
+    assert_eq!(
+        (copy.origin, &copy.xyz, &copy.intensity, &copy.rgb),
+        (source.origin, &source.xyz, &source.intensity, &source.rgb)
+    );
+    let labels = copy.labels.unwrap();
+    assert_eq!(labels.len(), 56035);
+    assert!(labels.iter().all(|l| six_class_raw_ids().contains(l)));
+
+    // A LAS 1.2 point format 3 file holds classes 0-31 only: semantic-kitti-6's ids (40, 50, ...) are a
+    // clear error naming the file and a point, and nothing is written.
+    let las = data.join("las/sample_c.las");
+    let out = dir.join("las_pred");
+    let err = expect_clean_error(
+        &["predict", "--checkpoint", ckpt, "--input", las.to_str().unwrap(), "--out", out.to_str().unwrap()],
+        "does not fit",
+    );
+    assert!(err.contains("sample_c.las") && err.contains("point ") && err.contains("0-31"), "{err}");
+    assert!(!out.join("sample_c.las").exists());
+
+    // A PLY with colour, an extra property and a comment: all kept, a `uint label` added, the colour
+    // not replaced by class colours.
+    let scan = gidseg_io::read_cloud(&data.join("unlabelled/kitti_object_training_000008.bin")).unwrap();
+    let n = scan.len();
+    let mut ply = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment from a scanner\nelement vertex {n}\nproperty float x\n\
+         property float y\nproperty float z\nproperty float intensity\nproperty uchar red\nproperty uchar green\n\
+         property uchar blue\nproperty float quality\nend_header\n"
+    )
+    .into_bytes();
+    let header_len = ply.len();
+    for (i, (p, v)) in scan.xyz.iter().zip(&scan.intensity).enumerate() {
+        p.iter().chain([v]).for_each(|c| ply.extend(c.to_le_bytes()));
+        ply.extend([(i % 256) as u8, 7, 200]);
+        ply.extend((i as f32 * 0.5).to_le_bytes());
+    }
+    let input = dir.join("scanner.ply");
+    std::fs::write(&input, &ply).unwrap();
+    let out = dir.join("ply_pred");
+    let o = predict_into(ckpt, &input, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got = std::fs::read(out.join("scanner.ply")).unwrap();
+    let want_header =
+        String::from_utf8_lossy(&ply[..header_len]).replace("end_header", "property uint label\nend_header");
+    assert!(got.starts_with(want_header.as_bytes()), "{}", String::from_utf8_lossy(&got[..want_header.len()]));
+    assert_eq!(got.len(), ply.len() + "property uint label\n".len() + 4 * n);
+    let (body, labelled) = (&ply[header_len..], &got[want_header.len()..]);
+    for (i, (v, w)) in body.chunks(23).zip(labelled.chunks(27)).enumerate() {
+        assert_eq!(v, &w[..23], "vertex {i}: every property kept");
+        assert!(six_class_raw_ids().contains(&u32::from_le_bytes(w[23..].try_into().unwrap())), "vertex {i}");
+    }
 }

@@ -16,9 +16,11 @@ pub enum OutFormat {
     Label,
     /// Semantic3D `.labels` (one raw id a line).
     Labels,
-    /// LAS with the prediction as classification.
+    /// LAS (LAZ for a `.laz` input) with the prediction as classification: a LAS/LAZ input copied
+    /// with only the classification changed.
     Las,
-    /// Binary PLY with a `label` property, coloured by class.
+    /// PLY with the prediction as `label`: a PLY input copied with only its label property set (or
+    /// added); other inputs as binary PLY coloured by class.
     Ply,
 }
 
@@ -217,7 +219,14 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
         if let Some(dir) = output.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
-        gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
+        // In the input's own LAS/LAZ or PLY format the output is the input file with new labels;
+        // otherwise the cloud is written anew.
+        let source = unit.cloud_path();
+        if gidseg_io::can_write_like(&source, &output) {
+            gidseg_io::write_prediction_like(&source, &output, &raw)?;
+        } else {
+            gidseg_io::write_prediction(&output, &pred.cloud, &raw, &predictor.schema)?;
+        }
         let write_ms = t.elapsed().as_secs_f64() * 1e3;
         let times = pred.times;
         scans.push(ScanReport {
