@@ -1,5 +1,6 @@
 //! `gidseg predict` with a checkpoint trained on the real fixture: every output format, skip and
-//! redo, LAS input, the broadcast labelling every point, `bench predict`, clean errors.
+//! redo, LAS/LAZ and PLY inputs copied with the prediction, the broadcast labelling every point,
+//! `bench predict`, clean errors.
 
 mod common;
 use common::*;
@@ -154,6 +155,8 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
         serde_json::from_slice(&std::fs::read(mixed_out.join("predict_report.json")).unwrap()).unwrap();
     assert_eq!((report["predicted"].as_u64(), report["failed"].as_array().map(Vec::len)), (Some(1), Some(2)));
 
+    predictions_in_the_input_format_copy_the_input(&data, dir.path(), ckpt);
+
     // End-to-end timing on the real scan.
     let bench = gidseg_json(&[
         "bench",
@@ -191,4 +194,73 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
         ],
         "bad.safetensors",
     );
+}
+
+fn predict_into(ckpt: &str, input: &Path, out: &Path) -> std::process::Output {
+    gidseg(&["predict", "--checkpoint", ckpt, "--input", input.to_str().unwrap(), "--out", out.to_str().unwrap()])
+}
+
+/// LAS/LAZ and PLY inputs come back as copies of themselves with the predicted labels (the byte-level
+/// checks of every field are `gidseg-io`'s `write_like` tests; here, that `predict` uses the copy).
+fn predictions_in_the_input_format_copy_the_input(data: &Path, dir: &Path, ckpt: &str) {
+    // An IGN LiDAR HD tile (LAS 1.4 point format 8, WKT CRS, NIR) comes back as LAZ with the same header
+    // and VLRs, the same points, the prediction as classification.
+    let tile = data.join("las/ign/test_data_77050_627760_LA93_IGN69.laz");
+    let out = dir.join("laz_pred");
+    // (A SemanticKITTI checkpoint: its classes mapped into ASPRS codes by name.)
+    let o = gidseg(&[
+        "predict",
+        "--checkpoint",
+        ckpt,
+        "--input",
+        tile.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--force-schema",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let written = out.join("test_data_77050_627760_LA93_IGN69.laz");
+    let (a, b) = (std::fs::read(&tile).unwrap(), std::fs::read(&written).unwrap());
+    let start = u32::from_le_bytes(a[96..100].try_into().unwrap()) as usize;
+    assert!(a[..start] == b[..start], "header and VLRs byte-identical");
+    let (source, copy) = (gidseg_io::read_cloud(&tile).unwrap(), gidseg_io::read_cloud(&written).unwrap());
+    assert_eq!(
+        (copy.origin, &copy.xyz, &copy.intensity, &copy.rgb),
+        (source.origin, &source.xyz, &source.intensity, &source.rgb)
+    );
+    let labels = copy.labels.unwrap();
+    assert_eq!(labels.len(), 56035);
+    assert!(labels.iter().all(|l| [0, 2, 6].contains(l)), "ground 2, building 6, the rest 0");
+
+    // A PLY with colour, an extra property and a comment: all kept, a `uint label` added, the colour
+    // not replaced by class colours.
+    let scan = gidseg_io::read_cloud(&data.join("unlabelled/kitti_object_training_000008.bin")).unwrap();
+    let n = scan.len();
+    let mut ply = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment from a scanner\nelement vertex {n}\nproperty float x\n\
+         property float y\nproperty float z\nproperty float intensity\nproperty uchar red\nproperty uchar green\n\
+         property uchar blue\nproperty float quality\nend_header\n"
+    )
+    .into_bytes();
+    let header_len = ply.len();
+    for (i, (p, v)) in scan.xyz.iter().zip(&scan.intensity).enumerate() {
+        p.iter().chain([v]).for_each(|c| ply.extend(c.to_le_bytes()));
+        ply.extend([(i % 256) as u8, 7, 200]);
+        ply.extend((i as f32 * 0.5).to_le_bytes());
+    }
+    let input = dir.join("scanner.ply");
+    std::fs::write(&input, &ply).unwrap();
+    let out = dir.join("ply_pred");
+    let o = predict_into(ckpt, &input, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got = std::fs::read(out.join("scanner.ply")).unwrap();
+    let want_header =
+        String::from_utf8_lossy(&ply[..header_len]).replace("end_header", "property uint label\nend_header");
+    assert!(got.starts_with(want_header.as_bytes()), "{}", String::from_utf8_lossy(&got[..want_header.len()]));
+    assert_eq!(got.len(), ply.len() + "property uint label\n".len() + 4 * n);
+    let (body, labelled) = (&ply[header_len..], &got[want_header.len()..]);
+    for (i, (v, w)) in body.chunks(23).zip(labelled.chunks(27)).enumerate() {
+        assert_eq!(v, &w[..23], "vertex {i}: every property kept");
+        assert!(six_class_raw_ids().contains(&u32::from_le_bytes(w[23..].try_into().unwrap())), "vertex {i}");
+    }
 }
