@@ -159,3 +159,27 @@ fn truncated_las_is_a_clean_error() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     expect_clean_error(&["info", cut.to_str().unwrap()], "cut.las");
 }
+
+#[test]
+fn a_las_tile_shows_its_header_crs_extra_dimensions_and_stored_intensity() {
+    let Some(data) = fixtures() else { return };
+    let tile = data.join("las/ign/test_data_77055_627760_LA93_IGN69.laz");
+    let info = gidseg_json(&["info", tile.to_str().unwrap(), "--json"]);
+    let las = &info["las"];
+    assert_eq!((las["version"].as_str(), las["point_format"].as_u64()), (Some("1.4"), Some(8)));
+    assert_eq!(las["compressed"], true);
+    assert_eq!(las["scale"], serde_json::json!([0.01, 0.01, 0.01]));
+    assert_eq!(las["crs"], "RGF93 v1 / Lambert-93");
+    assert_eq!((las["intensity_raw_min"].as_u64(), las["intensity_raw_max"].as_u64()), (Some(64), Some(2562)));
+    let extra =
+        gidseg_json(&["info", data.join("las/las_with_several_extra_byte_bloc.laz").to_str().unwrap(), "--json"]);
+    assert_eq!(extra["las"]["extra_dimensions"], serde_json::json!(["Deviation", "confidence"]));
+    // The text form says the same; a scan that is no LAS file has no such lines.
+    let text = gidseg(&["info", tile.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("las         version 1.4, point format 8, LAZ"), "{text}");
+    assert!(text.contains("crs         RGF93 v1 / Lambert-93"), "{text}");
+    let scan =
+        gidseg_json(&["info", data.join("semantickitti/sequences/00/velodyne/000000.bin").to_str().unwrap(), "--json"]);
+    assert!(scan.get("las").is_none());
+}

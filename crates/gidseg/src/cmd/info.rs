@@ -46,6 +46,18 @@ struct Info {
     ignored: usize,
     /// Raw label id -> (name, points), as stored in the file.
     raw_labels: BTreeMap<u32, (String, usize)>,
+    /// LAS / LAZ only: the header (version, point format, scale, offset, CRS, extra dimensions,
+    /// VLRs) and the stored 16-bit intensity range.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    las: Option<LasInfo>,
+}
+
+#[derive(Serialize)]
+struct LasInfo {
+    #[serde(flatten)]
+    header: gidseg_io::lasfile::LasHeader,
+    intensity_raw_min: Option<u16>,
+    intensity_raw_max: Option<u16>,
 }
 
 pub fn run(args: InfoArgs) -> Result<()> {
@@ -82,6 +94,15 @@ pub fn run(args: InfoArgs) -> Result<()> {
         class_order: Vec::new(),
         ignored: 0,
         raw_labels: BTreeMap::new(),
+        las: match format {
+            // The reader maps the stored u16 to [0, 1] by / 65535, which the product undoes exactly.
+            Format::Las { .. } => Some(LasInfo {
+                header: gidseg_io::lasfile::describe(&args.path)?,
+                intensity_raw_min: irange.map(|r| (r.0 * 65535.0).round() as u16),
+                intensity_raw_max: irange.map(|r| (r.1 * 65535.0).round() as u16),
+            }),
+            _ => None,
+        },
     };
     if let Some(labels) = &cloud.labels {
         let schema_name = args.schema.clone().unwrap_or_else(|| label_format.default_schema().to_string());
@@ -135,6 +156,28 @@ fn print_text(info: &Info) {
         println!("intensity   {lo:.4} .. {hi:.4}");
     }
     println!("rgb         {}", if info.has_rgb { "yes" } else { "no" });
+    if let Some(las) = &info.las {
+        let h = &las.header;
+        println!(
+            "las         version {}, point format {}{}",
+            h.version,
+            h.point_format,
+            if h.compressed { ", LAZ" } else { "" }
+        );
+        println!("scale       {} {} {}", h.scale[0], h.scale[1], h.scale[2]);
+        println!("offset      {} {} {}", h.offset[0], h.offset[1], h.offset[2]);
+        println!("crs         {}", h.crs.as_deref().unwrap_or("none given"));
+        if let (Some(lo), Some(hi)) = (las.intensity_raw_min, las.intensity_raw_max) {
+            println!("intensity16 {lo} .. {hi} (as stored)");
+        }
+        println!(
+            "extra dims  {}",
+            if h.extra_dimensions.is_empty() { "none".to_string() } else { h.extra_dimensions.join(", ") }
+        );
+        for r in &h.records {
+            println!("  record    {r}");
+        }
+    }
     if let Some(schema) = &info.schema {
         println!("labels      schema {schema}");
         println!("  {:>6}  {:<22} {:>10}", "raw id", "name", "points");
