@@ -188,9 +188,13 @@ pub fn accumulate_scans(
 /// One sub-map tile of a pose-less cloud: the indices of its points in the cloud.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tile {
-    /// Integer tile coordinates, `floor(p / size)` per axis.
+    /// Integer tile coordinates, `floor(p / size)` per axis (for windows, of their xy start in
+    /// half sizes).
     pub key: [i32; 3],
     pub points: Vec<u32>,
+    /// The xy centre of the tile (z 0): its points are moved by minus it so that the network sees
+    /// sensor-scale coordinates, as for a scan.
+    pub center: [f32; 3],
 }
 
 impl Tile {
@@ -198,36 +202,53 @@ impl Tile {
     pub fn id(&self) -> String {
         format!("{}_{}_{}", self.key[0], self.key[1], self.key[2])
     }
-
-    /// The xy centre of the tile: the tile's points are moved by `-centre` (z unchanged) so that
-    /// the network sees sensor-scale coordinates, as for a scan.
-    pub fn center(&self, size: [f32; 3]) -> [f32; 3] {
-        [(self.key[0] as f32 + 0.5) * size[0], (self.key[1] as f32 + 0.5) * size[1], 0.0]
-    }
 }
 
-/// Cuts a cloud into tiles of `size` metres (the paper's 40 x 40 x 10 m for Semantic3D); every
-/// finite point lies in exactly one tile, tiles come in key order, empty tiles are left out.
-pub fn tile_submaps(xyz: &[[f32; 3]], size: [f32; 3]) -> Vec<Tile> {
-    let mut keyed: Vec<([i32; 3], u32)> = xyz
-        .iter()
-        .enumerate()
-        .filter(|(_, p)| p.iter().all(|c| c.is_finite()))
-        .map(|(i, p)| {
-            let k: [i32; 3] =
-                std::array::from_fn(|a| (p[a] / size[a]).floor().clamp(i32::MIN as f32, i32::MAX as f32) as i32);
-            (k, i as u32)
-        })
-        .collect();
+/// Points grouped by integer key, in key order; `center` gives a key's tile centre.
+fn group(mut keyed: Vec<([i32; 3], u32)>, center: impl Fn([i32; 3]) -> [f32; 3]) -> Vec<Tile> {
     keyed.sort_unstable();
     let mut tiles: Vec<Tile> = Vec::new();
     for (k, i) in keyed {
         match tiles.last_mut() {
             Some(t) if t.key == k => t.points.push(i),
-            _ => tiles.push(Tile { key: k, points: vec![i] }),
+            _ => tiles.push(Tile { key: k, points: vec![i], center: center(k) }),
         }
     }
     tiles
+}
+
+fn cell(v: f32, size: f32) -> i32 {
+    (v / size).floor().clamp(i32::MIN as f32, i32::MAX as f32) as i32
+}
+
+/// Windows of `size` metres at a stride of half their xy size (z cut as [`tile_submaps`] cuts it):
+/// every finite point lies in four windows, and in one of them at least a quarter of the size from
+/// its xy border, so that a prediction voting across them (weighted by that distance) has no seam
+/// where [`tile_submaps`] has its borders. Key `k` of an axis covers `[k, k + 2) * size / 2`.
+pub fn tile_windows(xyz: &[[f32; 3]], size: [f32; 3]) -> Vec<Tile> {
+    let half = [size[0] / 2.0, size[1] / 2.0];
+    let mut keyed = Vec::with_capacity(xyz.len() * 4);
+    for (i, p) in xyz.iter().enumerate().filter(|(_, p)| p.iter().all(|c| c.is_finite())) {
+        let (fx, fy, z) = (cell(p[0], half[0]), cell(p[1], half[1]), cell(p[2], size[2]));
+        for kx in [fx.saturating_sub(1), fx] {
+            for ky in [fy.saturating_sub(1), fy] {
+                keyed.push(([kx, ky, z], i as u32));
+            }
+        }
+    }
+    group(keyed, |k| [k[0] as f32 * half[0] + half[0], k[1] as f32 * half[1] + half[1], 0.0])
+}
+
+/// Cuts a cloud into tiles of `size` metres (the paper's 40 x 40 x 10 m for Semantic3D); every
+/// finite point lies in exactly one tile, tiles come in key order, empty tiles are left out.
+pub fn tile_submaps(xyz: &[[f32; 3]], size: [f32; 3]) -> Vec<Tile> {
+    let keyed: Vec<([i32; 3], u32)> = xyz
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.iter().all(|c| c.is_finite()))
+        .map(|(i, p)| (std::array::from_fn(|a| cell(p[a], size[a])), i as u32))
+        .collect();
+    group(keyed, |k| [(k[0] as f32 + 0.5) * size[0], (k[1] as f32 + 0.5) * size[1], 0.0])
 }
 
 #[cfg(test)]
@@ -290,6 +311,37 @@ mod tests {
         assert_eq!(tiles[1].points, vec![0, 3]);
         assert_eq!(tiles.iter().map(|t| t.points.len()).sum::<usize>(), 5);
         assert_eq!(tiles[1].id(), "0_0_0");
-        assert_eq!(tiles[3].center([40.0, 40.0, 10.0]), [60.0, 20.0, 0.0]);
+        assert_eq!(tiles[3].center, [60.0, 20.0, 0.0]);
+    }
+
+    #[test]
+    fn windows_hold_every_point_four_times_once_a_quarter_from_their_border() {
+        let size = [40.0f32, 40.0, 10.0];
+        // Points on a grid across several windows, borders of the tiles among them, and a NaN.
+        let mut xyz: Vec<[f32; 3]> = Vec::new();
+        for i in -50..=50 {
+            for j in -30..=30 {
+                xyz.push([i as f32 * 1.7 + 0.05, j as f32 * 2.3 - 0.4, (i + j) as f32 * 0.3]);
+            }
+        }
+        xyz.push([f32::NAN, 0.0, 0.0]);
+        let windows = tile_windows(&xyz, size);
+        let mut seen = vec![0usize; xyz.len()];
+        let mut best = vec![f32::NEG_INFINITY; xyz.len()];
+        for w in &windows {
+            for &i in &w.points {
+                let p = xyz[i as usize];
+                let margin = (20.0 - (p[0] - w.center[0]).abs()).min(20.0 - (p[1] - w.center[1]).abs());
+                assert!(margin >= 0.0, "point {i} {p:?} outside window {:?} centred at {:?}", w.key, w.center);
+                seen[i as usize] += 1;
+                best[i as usize] = best[i as usize].max(margin);
+            }
+        }
+        let last = xyz.len() - 1;
+        assert_eq!(seen[last], 0, "a non-finite point is in no window");
+        assert!(seen[..last].iter().all(|&n| n == 4), "every point in four windows");
+        // Every point is at least a quarter of the window's size (10 m) from some window's border.
+        let worst = best[..last].iter().copied().fold(f32::INFINITY, f32::min);
+        assert!(worst >= 10.0 - 1e-3, "a point only {worst} m inside its best window");
     }
 }

@@ -38,7 +38,7 @@
 
 use crate::config::{CACHE_FORMAT_VERSION, Config};
 use crate::error::{Error, Result};
-use crate::prepare::{PreparedScan, prepare_unit};
+use crate::prepare::{PreparedScan, Tiling, prepare_unit};
 use crate::sparse::write_sparse_file;
 use crate::units::{Dataset, Unit, UnitKind, schema_for};
 use gidseg_io::LabelSchema;
@@ -358,7 +358,7 @@ fn process(
             ("offset".to_string(), serde_json::to_string(&offset).expect("floats serialise")),
         ])
     };
-    let prepared = prepare_unit(unit, dataset, cfg, schema, true)?;
+    let prepared = prepare_unit(unit, dataset, cfg, schema, true, Tiling::Tiles)?;
     let mut rec = EntryRecord {
         files: Vec::new(),
         exports: Vec::new(),

@@ -4,7 +4,7 @@
 //! unit's sources (a scan with its window, or a pose-less file cut into sub-map tiles) and
 //! [`prepare`] makes each local map's inputs.
 
-use crate::accumulate::{Tile, accumulate_scans, tile_submaps};
+use crate::accumulate::{Tile, accumulate_scans, tile_submaps, tile_windows};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::neighbors::{NeighborGrid, radius_knn};
@@ -193,6 +193,18 @@ pub struct PreparedPart {
     /// Tiles only: the tile's points in the tile's frame (a scan part's own points are its unit's
     /// cloud, see [`PreparedUnit::own_xyz`]).
     pub tile_xyz: Option<Vec<[f32; 3]>>,
+    /// Overlapping windows only ([`Tiling::Windows`]): half the window's x and y size, the reach
+    /// from its centre to its border, which weighs its votes.
+    pub window: Option<[f32; 2]>,
+}
+
+/// How a pose-less file is cut: sub-map tiles that partition it (the cache's entries, the
+/// paper's), or windows that overlap by half for a prediction to vote across
+/// ([`crate::accumulate::tile_windows`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tiling {
+    Tiles,
+    Windows,
 }
 
 /// A unit made ready for the network: its parts and the cloud its points came from.
@@ -235,12 +247,14 @@ fn read_unit_cloud(path: &Path, labels: Option<&PathBuf>, with_labels: bool) -> 
 
 /// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
 /// ignores whatever labels the sources hold (prediction of data labelled in another schema).
+/// `tiling` says how a pose-less file is cut (scans are not cut).
 pub fn prepare_unit(
     unit: &Unit,
     dataset: Dataset,
     cfg: &Config,
     schema: &LabelSchema,
     with_labels: bool,
+    tiling: Tiling,
 ) -> Result<PreparedUnit> {
     match &unit.kind {
         UnitKind::Scan { seq, names, t, to_world } => {
@@ -280,7 +294,14 @@ pub fn prepare_unit(
             if let Some(l) = &mut cloud.labels {
                 l.truncate(map.center_points);
             }
-            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: points_read, tile_xyz: None };
+            let part = PreparedPart {
+                scan,
+                point_index: None,
+                offset: [0.0; 3],
+                points: points_read,
+                tile_xyz: None,
+                window: None,
+            };
             Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
         }
         UnitKind::LoneScan { path, labels } => {
@@ -303,7 +324,14 @@ pub fn prepare_unit(
             };
             let scan = prepare(&local, cfg, &unit.id)?;
             let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse));
-            let part = PreparedPart { scan, point_index: None, offset: [0.0; 3], points: cloud.len(), tile_xyz: None };
+            let part = PreparedPart {
+                scan,
+                point_index: None,
+                offset: [0.0; 3],
+                points: cloud.len(),
+                tile_xyz: None,
+                window: None,
+            };
             Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
         }
         UnitKind::File { path, labels } => {
@@ -323,8 +351,13 @@ pub fn prepare_unit(
             tile_cfg.accumulate.crop_radius = f32::INFINITY;
             let labelled = cloud.labels.is_some();
             let mut parts = Vec::new();
-            for tile in tile_submaps(&cloud.xyz, cfg.accumulate.submap) {
-                let (sub, offset) = tile_cloud(&cloud, &tile, cfg.accumulate.submap);
+            let size = cfg.accumulate.submap;
+            let (tiles, window) = match tiling {
+                Tiling::Tiles => (tile_submaps(&cloud.xyz, size), None),
+                Tiling::Windows => (tile_windows(&cloud.xyz, size), Some([size[0] / 2.0, size[1] / 2.0])),
+            };
+            for tile in tiles {
+                let (sub, offset) = tile_cloud(&cloud, &tile);
                 let pick = |v: &[u16]| -> Vec<u16> { tile.points.iter().map(|&i| v[i as usize]).collect() };
                 let (c, s) = (pick(&classes), pick(&sparse));
                 let local = LocalMap {
@@ -341,6 +374,7 @@ pub fn prepare_unit(
                     offset,
                     points: sub.len(),
                     tile_xyz: Some(sub.xyz),
+                    window,
                 });
             }
             Ok(PreparedUnit { points_read: cloud.len(), cloud, parts, annotation })
@@ -350,8 +384,8 @@ pub fn prepare_unit(
 
 /// A tile's points moved by minus its xy centre, and where the tile's origin lies in the file's
 /// frame (the cloud's own origin plus that centre).
-fn tile_cloud(cloud: &PointCloud, tile: &Tile, size: [f32; 3]) -> (PointCloud, [f64; 3]) {
-    let c = tile.center(size);
+fn tile_cloud(cloud: &PointCloud, tile: &Tile) -> (PointCloud, [f64; 3]) {
+    let c = tile.center;
     let sub = PointCloud {
         xyz: tile
             .points

@@ -222,7 +222,15 @@ fn own_sparse_labels_annotate_scans_that_have_no_labels_of_their_own() {
     kitti::write_scan(&new_scan, &scan(9)).unwrap();
     let units = units::units_for_input(&new_scan, None, &cfg).unwrap();
     let schema = gidseg_io::LabelSchema::load("semantic-kitti-6").unwrap();
-    let prepared = gidseg_geom::prepare::prepare_unit(&units[0].1, units[0].0, &cfg, &schema, false).unwrap();
+    let prepared = gidseg_geom::prepare::prepare_unit(
+        &units[0].1,
+        units[0].0,
+        &cfg,
+        &schema,
+        false,
+        gidseg_geom::prepare::Tiling::Tiles,
+    )
+    .unwrap();
     assert_eq!(prepared.parts[0].scan.point_voxel.len(), 3000);
 }
 

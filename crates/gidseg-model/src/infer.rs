@@ -56,6 +56,23 @@ pub fn predict_voxels_in_passes(
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> candle_core::Result<Vec<u16>> {
+    let votes = voxel_votes_in_passes(net, scan, n_v, passes, rng, device)?;
+    Ok(votes
+        .chunks_exact(net.classes)
+        .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
+        .collect())
+}
+
+/// The votes behind [`predict_voxels_in_passes`]: each voxel's softmax summed over the samples
+/// that hold it, `[voxels * classes]` row-major.
+pub fn voxel_votes_in_passes(
+    net: &Network,
+    scan: &ScanData,
+    n_v: usize,
+    passes: usize,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> candle_core::Result<Vec<f32>> {
     let classes = net.classes;
     let mut votes = vec![0f32; scan.len() * classes];
     let tiles: Vec<Vec<u32>> =
@@ -75,10 +92,7 @@ pub fn predict_voxels_in_passes(
             }
         }
     }
-    Ok(votes
-        .chunks_exact(classes)
-        .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
-        .collect())
+    Ok(votes)
 }
 
 /// The network's logits `[voxels, classes]` for the sample `voxel` of `scan` (no augmentation).

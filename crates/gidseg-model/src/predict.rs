@@ -12,14 +12,14 @@
 
 use crate::checkpoint::{self, CheckpointInfo};
 use crate::error::ModelError;
-use crate::infer::{network_from, predict_voxels_in_passes, sample_logits, voxel_order};
+use crate::infer::{network_from, predict_voxels_in_passes, sample_logits, voxel_order, voxel_votes_in_passes};
 use crate::model::Network;
 use crate::params::Params;
 use crate::run::RunConfig;
 use candle_core::Device;
-use gidseg_geom::broadcast::VoxelIndex;
+use gidseg_geom::broadcast::{Fallback, VoxelIndex};
 use gidseg_geom::prepare::PreparedScan;
-use gidseg_geom::prepare::prepare_unit;
+use gidseg_geom::prepare::{Tiling, prepare_unit};
 use gidseg_geom::sample::sample_uniform;
 use gidseg_geom::units::{Dataset, Unit};
 use gidseg_io::schema::IGNORE;
@@ -144,7 +144,48 @@ impl Predictor {
         }
     }
 
+    /// Predicted voxels of one prepared scan and each one's class probabilities (`[voxels *
+    /// classes]`): the mean softmax over the samples that hold it (`Full`), or over its one sample.
+    fn voxel_probabilities(
+        &self,
+        scan: &PreparedScan,
+        coverage: Coverage,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<(Vec<u32>, Vec<f32>)> {
+        let (n_v, classes) = (self.config.preprocess.sample.n_v, self.net.classes);
+        if scan.is_empty() {
+            return Ok((Vec::new(), Vec::new()));
+        }
+        match coverage {
+            Coverage::Full => {
+                let mut votes = voxel_votes_in_passes(&self.net, scan, n_v, self.passes, rng, &self.device)?;
+                for v in votes.chunks_exact_mut(classes) {
+                    let sum: f32 = v.iter().sum();
+                    v.iter_mut().for_each(|x| *x /= sum.max(f32::MIN_POSITIVE));
+                }
+                Ok(((0..scan.len() as u32).collect(), votes))
+            }
+            Coverage::Single => {
+                let voxel = voxel_order(sample_uniform(scan.len(), n_v, rng).voxel);
+                let logits = sample_logits(&self.net, scan, &voxel, &self.device)?;
+                let prob = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
+                let (mut v, mut p) = (Vec::with_capacity(voxel.len()), Vec::with_capacity(voxel.len() * classes));
+                for (&vx, row) in voxel.iter().zip(&prob) {
+                    if v.last() != Some(&vx) {
+                        v.push(vx);
+                        p.extend_from_slice(row);
+                    }
+                }
+                Ok((v, p))
+            }
+        }
+    }
+
     /// Predicts every point of a unit. `seed` seeds the samples (the same seed, the same labels).
+    /// A pose-less file is cut into windows that overlap by half ([`Tiling::Windows`]); each point
+    /// takes the class of the highest sum, over the windows that hold it, of its nearest voxel's
+    /// probabilities weighted by the point's distance to the window's border, so that no class
+    /// changes at a window's edge for want of context.
     pub fn predict_unit(
         &self,
         unit: &Unit,
@@ -154,14 +195,51 @@ impl Predictor {
     ) -> Result<UnitPrediction, ModelError> {
         let cfg = &self.config.preprocess;
         let t0 = Instant::now();
-        let prepared = prepare_unit(unit, dataset, cfg, &self.schema, false)?;
+        let prepared = prepare_unit(unit, dataset, cfg, &self.schema, false, Tiling::Windows)?;
         let mut times = StepTimes { preprocess_ms: ms(t0), ..Default::default() };
         let mut classes = vec![IGNORE; prepared.cloud.len()];
         let (mut voxels, mut predicted_voxels, mut beyond_radius) = (0, 0, 0);
+        let n_classes = self.net.classes;
+        // Windows' weighted votes, `[points * classes]`, where the unit is cut into windows.
+        let mut votes: Vec<f32> = Vec::new();
+        // Per point in a window: 1 where every window's nearest voxel lay beyond the radius so far,
+        // 2 where one lay within it.
+        let mut reach: Vec<u8> = Vec::new();
         for (i, part) in prepared.parts.iter().enumerate() {
             let t = Instant::now();
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(i as u64);
+            if let (Some(half), Some(point_index)) = (part.window, &part.point_index) {
+                let (vox, prob) = self.voxel_probabilities(&part.scan, coverage, &mut rng)?;
+                times.network_ms += ms(t);
+                let t = Instant::now();
+                voxels += part.scan.len();
+                predicted_voxels += vox.len();
+                let points: Vec<[f32; 3]> = vox.iter().map(|&v| part.scan.xyz[v as usize]).collect();
+                let own = prepared.own_xyz(part);
+                let nearest = VoxelIndex::new(&points)?.nearest(own);
+                votes.resize(prepared.cloud.len() * n_classes, 0.0);
+                reach.resize(prepared.cloud.len(), 0);
+                let r2 = cfg.broadcast.radius * cfg.broadcast.radius;
+                for ((p, &(v, d2)), &at) in own.iter().zip(&nearest).zip(point_index) {
+                    if !d2.is_finite() {
+                        continue;
+                    }
+                    let r = &mut reach[at as usize];
+                    *r = (*r).max(if d2 > r2 { 1 } else { 2 });
+                    if d2 > r2 && cfg.broadcast.fallback == Fallback::Ignore {
+                        continue;
+                    }
+                    // Nearer the window's centre, more context on every side: a heavier vote.
+                    let w = (half[0] - p[0].abs()).min(half[1] - p[1].abs()).max(1e-3);
+                    let (from, to) = (v as usize * n_classes, at as usize * n_classes);
+                    for (acc, &x) in votes[to..to + n_classes].iter_mut().zip(&prob[from..from + n_classes]) {
+                        *acc += w * x;
+                    }
+                }
+                times.broadcast_ms += ms(t);
+                continue;
+            }
             let (vox, cls) = self.voxel_classes(&part.scan, coverage, &mut rng)?;
             times.network_ms += ms(t);
             let t = Instant::now();
@@ -182,6 +260,13 @@ impl Predictor {
             }
             times.broadcast_ms += ms(t);
         }
+        for (c, v) in classes.iter_mut().zip(votes.chunks_exact(n_classes.max(1))) {
+            let (best, top) = v.iter().enumerate().fold((0, 0.0f32), |b, (k, &x)| if x > b.1 { (k, x) } else { b });
+            if top > 0.0 {
+                *c = best as u16;
+            }
+        }
+        beyond_radius += reach.iter().filter(|&&r| r == 1).count();
         let mut cloud = prepared.cloud;
         cloud.labels = None;
         Ok(UnitPrediction { id: unit.id.clone(), cloud, classes, times, voxels, predicted_voxels, beyond_radius })

@@ -8,7 +8,7 @@
 //! their labelled points; unlabelled ones are left out.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::prepare::prepare_unit;
+use gidseg_geom::prepare::{Tiling, prepare_unit};
 use gidseg_geom::sample::tile_cover;
 use gidseg_geom::units::units_for_input;
 use gidseg_io::schema::IGNORE;
@@ -74,7 +74,7 @@ fn voxel_features(args: &TsneArgs, predictor: &Predictor) -> Result<(Vec<f32>, u
         [one] => one.clone(),
         _ => bail!("{}: give one scan or cloud, not {} of them", args.input.display(), units.len()),
     };
-    let prepared = prepare_unit(&unit, dataset, cfg, &predictor.schema, true)?;
+    let prepared = prepare_unit(&unit, dataset, cfg, &predictor.schema, true, Tiling::Tiles)?;
     let n_v = cfg.sample.n_v;
     let device = &predictor.device;
     let (mut features, mut classes, mut dims) = (Vec::new(), Vec::new(), 0);
