@@ -156,6 +156,7 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     assert_eq!((report["predicted"].as_u64(), report["failed"].as_array().map(Vec::len)), (Some(1), Some(2)));
 
     predictions_in_the_input_format_copy_the_input(&data, dir.path(), ckpt);
+    a_pose_less_cloud_is_predicted_alike_wherever_its_sub_maps_start(&data, dir.path(), ckpt);
 
     // End-to-end timing on the real scan.
     let bench = gidseg_json(&[
@@ -263,4 +264,37 @@ fn predictions_in_the_input_format_copy_the_input(data: &Path, dir: &Path, ckpt:
         assert_eq!(v, &w[..23], "vertex {i}: every property kept");
         assert!(six_class_raw_ids().contains(&u32::from_le_bytes(w[23..].try_into().unwrap())), "vertex {i}");
     }
+}
+
+/// A pose-less cloud (the real scan as a PLY file, cut into 40 m sub-maps by quick.toml's
+/// defaults) predicted again with every point moved by half a sub-map in x and y: its windows
+/// then start elsewhere, yet every point, those near the sub-map borders among them, keeps its
+/// label. With disjoint sub-maps the same shift changes labels, most near the borders (the
+/// quick model: 0.11 % of all, 0.15 % within 1.5 m of a border; the paper's network of
+/// configs/kitti-one-scan.toml: 36 % and 45 %).
+fn a_pose_less_cloud_is_predicted_alike_wherever_its_sub_maps_start(data: &Path, dir: &Path, ckpt: &str) {
+    let scan = gidseg_io::read_cloud(&data.join("semantickitti/sequences/00/velodyne/000002.bin")).unwrap();
+    let mut shifted = scan.clone();
+    shifted.xyz.iter_mut().for_each(|p| {
+        p[0] += 20.0;
+        p[1] += 20.0;
+    });
+    let mut labels = Vec::new();
+    for (name, cloud) in [("here", &scan), ("shifted", &shifted)] {
+        let input = dir.join(format!("{name}.ply"));
+        gidseg_io::write_cloud(&input, cloud).unwrap();
+        let out = dir.join(format!("{name}_pred"));
+        let o = predict_into(ckpt, &input, &out);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        labels.push(gidseg_io::read_cloud(&out.join(format!("{name}.ply"))).unwrap().labels.unwrap());
+    }
+    assert_eq!(labels[0].len(), 124478);
+    let near_border: Vec<usize> = (0..scan.len())
+        .filter(|&i| scan.xyz[i][..2].iter().any(|&c| ((c + 20.0).rem_euclid(40.0) - 20.0).abs() < 1.5))
+        .collect();
+    let agree = |idx: &[usize]| idx.iter().filter(|&&i| labels[0][i] == labels[1][i]).count() as f64 / idx.len() as f64;
+    let all: Vec<usize> = (0..scan.len()).collect();
+    assert!(near_border.len() > 10_000, "{} points near a border", near_border.len());
+    // The windows of the shifted cloud are the same windows one stride on: the very same labels.
+    assert!(agree(&all) == 1.0 && agree(&near_border) == 1.0, "{} / {}", agree(&all), agree(&near_border));
 }
