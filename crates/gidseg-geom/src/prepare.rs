@@ -245,6 +245,22 @@ fn read_unit_cloud(path: &Path, labels: Option<&PathBuf>, with_labels: bool) -> 
     Ok(cloud)
 }
 
+/// The cloud of a one-file unit (a lone scan, a pose-less file) with its points' classes and sparse
+/// annotation (see [`classes_and_sparse`]).
+fn read_file_unit(
+    path: &Path,
+    labels: Option<&PathBuf>,
+    schema: &LabelSchema,
+    cfg: &Config,
+    (dataset, id, with_labels): (Dataset, &str, bool),
+) -> Result<(PointCloud, Vec<u16>, Vec<u16>)> {
+    let cloud = read_unit_cloud(path, labels, with_labels)?;
+    let label_path = labels.map_or(path, |l| l.as_path());
+    let (classes, sparse) =
+        classes_and_sparse(cloud.labels.as_deref(), cloud.len(), label_path, schema, cfg, (dataset, id, with_labels))?;
+    Ok((cloud, classes, sparse))
+}
+
 /// Reads a unit's sources and prepares it as [`prepare`] does for the cache; `with_labels: false`
 /// ignores whatever labels the sources hold (prediction of data labelled in another schema).
 /// `tiling` says how a pose-less file is cut (scans are not cut).
@@ -305,16 +321,8 @@ pub fn prepare_unit(
             Ok(PreparedUnit { cloud, points_read, parts: vec![part], annotation })
         }
         UnitKind::LoneScan { path, labels } => {
-            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
-            let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) = classes_and_sparse(
-                cloud.labels.as_deref(),
-                cloud.len(),
-                &label_path,
-                schema,
-                cfg,
-                (dataset, &unit.id, with_labels),
-            )?;
+            let (cloud, classes, sparse) =
+                read_file_unit(path, labels.as_ref(), schema, cfg, (dataset, &unit.id, with_labels))?;
             let labelled = cloud.labels.is_some();
             let local = LocalMap {
                 cloud: &cloud,
@@ -335,16 +343,8 @@ pub fn prepare_unit(
             Ok(PreparedUnit { points_read: cloud.len(), cloud, parts: vec![part], annotation })
         }
         UnitKind::File { path, labels } => {
-            let cloud = read_unit_cloud(path, labels.as_ref(), with_labels)?;
-            let label_path = labels.clone().unwrap_or_else(|| path.clone());
-            let (classes, sparse) = classes_and_sparse(
-                cloud.labels.as_deref(),
-                cloud.len(),
-                &label_path,
-                schema,
-                cfg,
-                (dataset, &unit.id, with_labels),
-            )?;
+            let (cloud, classes, sparse) =
+                read_file_unit(path, labels.as_ref(), schema, cfg, (dataset, &unit.id, with_labels))?;
             let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
             // Tiles are no crop: every point of a tile is kept.
             let mut tile_cfg = cfg.clone();

@@ -57,10 +57,13 @@ pub fn predict_voxels_in_passes(
     device: &Device,
 ) -> candle_core::Result<Vec<u16>> {
     let votes = voxel_votes_in_passes(net, scan, n_v, passes, rng, device)?;
-    Ok(votes
-        .chunks_exact(net.classes)
-        .map(|v| v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b }).0 as u16)
-        .collect())
+    Ok(votes.chunks_exact(net.classes).map(|v| argmax(v).0 as u16).collect())
+}
+
+/// The index of the largest value (the first of equal ones) and the value; `(0, f32::MIN)` for an
+/// empty slice.
+pub(crate) fn argmax(v: &[f32]) -> (usize, f32) {
+    v.iter().enumerate().fold((0usize, f32::MIN), |b, (c, &x)| if x > b.1 { (c, x) } else { b })
 }
 
 /// The votes behind [`predict_voxels_in_passes`]: each voxel's softmax summed over the samples

@@ -12,7 +12,7 @@
 
 use crate::checkpoint::{self, CheckpointInfo};
 use crate::error::ModelError;
-use crate::infer::{network_from, predict_voxels_in_passes, sample_logits, voxel_order, voxel_votes_in_passes};
+use crate::infer::{argmax, network_from, predict_voxels_in_passes, sample_logits, voxel_order, voxel_votes_in_passes};
 use crate::model::Network;
 use crate::params::Params;
 use crate::run::RunConfig;
@@ -261,7 +261,7 @@ impl Predictor {
             times.broadcast_ms += ms(t);
         }
         for (c, v) in classes.iter_mut().zip(votes.chunks_exact(n_classes.max(1))) {
-            let (best, top) = v.iter().enumerate().fold((0, 0.0f32), |b, (k, &x)| if x > b.1 { (k, x) } else { b });
+            let (best, top) = argmax(v);
             if top > 0.0 {
                 *c = best as u16;
             }
