@@ -165,7 +165,9 @@ fn classes_and_sparse(
     label_path: &Path,
     schema: &LabelSchema,
     cfg: &Config,
-    (dataset, id, annotate): (Dataset, &str, bool),
+    dataset: Dataset,
+    id: &str,
+    annotate: bool,
 ) -> Result<(Vec<u16>, Vec<u16>)> {
     let classes = match raw {
         Some(raw) => schema.map_labels(label_path, raw)?,
@@ -252,12 +254,14 @@ fn read_file_unit(
     labels: Option<&PathBuf>,
     schema: &LabelSchema,
     cfg: &Config,
-    (dataset, id, with_labels): (Dataset, &str, bool),
+    dataset: Dataset,
+    id: &str,
+    with_labels: bool,
 ) -> Result<(PointCloud, Vec<u16>, Vec<u16>)> {
     let cloud = read_unit_cloud(path, labels, with_labels)?;
     let label_path = labels.map_or(path, |l| l.as_path());
     let (classes, sparse) =
-        classes_and_sparse(cloud.labels.as_deref(), cloud.len(), label_path, schema, cfg, (dataset, id, with_labels))?;
+        classes_and_sparse(cloud.labels.as_deref(), cloud.len(), label_path, schema, cfg, dataset, id, with_labels)?;
     Ok((cloud, classes, sparse))
 }
 
@@ -287,7 +291,7 @@ pub fn prepare_unit(
                 let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
                 let scan_id = format!("{}/{name}", seq.id);
                 let (c, s) =
-                    classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, (dataset, &scan_id, with_labels))?;
+                    classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id, with_labels)?;
                 if at == 0 {
                     annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
                 }
@@ -322,7 +326,7 @@ pub fn prepare_unit(
         }
         UnitKind::LoneScan { path, labels } => {
             let (cloud, classes, sparse) =
-                read_file_unit(path, labels.as_ref(), schema, cfg, (dataset, &unit.id, with_labels))?;
+                read_file_unit(path, labels.as_ref(), schema, cfg, dataset, &unit.id, with_labels)?;
             let labelled = cloud.labels.is_some();
             let local = LocalMap {
                 cloud: &cloud,
@@ -344,7 +348,7 @@ pub fn prepare_unit(
         }
         UnitKind::File { path, labels } => {
             let (cloud, classes, sparse) =
-                read_file_unit(path, labels.as_ref(), schema, cfg, (dataset, &unit.id, with_labels))?;
+                read_file_unit(path, labels.as_ref(), schema, cfg, dataset, &unit.id, with_labels)?;
             let annotation = Some((cloud.labels.clone().unwrap_or_else(|| vec![0; cloud.len()]), sparse.clone()));
             // Tiles are no crop: every point of a tile is kept.
             let mut tile_cfg = cfg.clone();

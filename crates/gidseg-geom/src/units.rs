@@ -34,10 +34,9 @@ impl Dataset {
         }
     }
 
-    /// Whether `path` has the extension of one of this pose-less dataset's clouds.
+    /// Whether `path` is a cloud file of this pose-less dataset (by its format).
     fn holds(&self, path: &Path) -> bool {
-        let ext = path.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
-        self.extensions().contains(&ext.as_str())
+        *self != Dataset::SemanticKitti && dataset_of(path) == Some(*self)
     }
 
     /// What `--root` of this dataset holds, for messages.
@@ -47,16 +46,6 @@ impl Dataset {
             Dataset::Semantic3d => "expected *.txt clouds with *.labels beside them, or one such file",
             Dataset::Las => "expected *.las / *.laz files, or one such file",
             Dataset::Ply => "expected *.ply files, or one such file",
-        }
-    }
-
-    /// File extensions of a pose-less dataset's clouds.
-    fn extensions(&self) -> &'static [&'static str] {
-        match self {
-            Dataset::SemanticKitti => &[],
-            Dataset::Semantic3d => &["txt"],
-            Dataset::Las => &["las", "laz"],
-            Dataset::Ply => &["ply"],
         }
     }
 }
@@ -109,7 +98,7 @@ fn check_root(dataset: Dataset, root: &Path) -> Result<()> {
         return Err(Error::input(root, format!("no such file or folder ({})", dataset.layout())));
     }
     if root.is_file() {
-        if dataset != Dataset::SemanticKitti && dataset.holds(root) {
+        if dataset.holds(root) {
             return Ok(());
         }
         let what = match dataset {

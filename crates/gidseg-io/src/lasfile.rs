@@ -57,6 +57,14 @@ struct Checked {
     laz: Option<laz::LazVlr>,
 }
 
+/// Opens a LAS / LAZ file and [`preflight`]s it: the file (at its start), its length and its header.
+fn open_checked(path: &Path) -> Result<(File, u64, Checked)> {
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    let checked = preflight(path, &mut file, file_len)?;
+    Ok((file, file_len, checked))
+}
+
 /// Fails early where a header's sizes do not fit the file. `las` and `laz` trust them, and allocate from
 /// them: a corrupt 4-byte LAZ chunk count alone makes `laz` ask for 64 GiB and abort the process.
 /// Leaves `file` at its start.
@@ -141,9 +149,8 @@ fn metadata_error(path: &Path, file_len: u64, e: las::Error) -> Error {
 
 /// Reads a `.las` or `.laz` file (compression is read from the header, not the name).
 pub fn read(path: &Path) -> Result<PointCloud> {
-    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    let promised = preflight(path, &mut file, file_len)?.promised;
+    let (file, file_len, checked) = open_checked(path)?;
+    let promised = checked.promised;
     let mut reader =
         Reader::new(BufReader::with_capacity(1 << 20, file)).map_err(|e| metadata_error(path, file_len, e))?;
     let header = reader.header();
@@ -347,9 +354,7 @@ impl ClassByte {
 /// which only each point's classification is its label (see the module doc). Compression follows the
 /// source's header.
 pub fn write_like(source: &Path, out: &Path, labels: &[u32]) -> Result<()> {
-    let mut file = File::open(source).map_err(|e| Error::io(source, e))?;
-    let file_len = file.metadata().map_err(|e| Error::io(source, e))?.len();
-    let checked = preflight(source, &mut file, file_len)?;
+    let (file, _, checked) = open_checked(source)?;
     if labels.len() as u64 != checked.promised {
         return Err(Error::labels(
             out,
@@ -495,6 +500,65 @@ fn copy_laz(
         }
         Ok(())
     })
+}
+
+/// What a LAS / LAZ header says beyond the points: for `gidseg info`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LasHeader {
+    /// `1.4`.
+    pub version: String,
+    pub point_format: u8,
+    pub compressed: bool,
+    pub scale: [f64; 3],
+    pub offset: [f64; 3],
+    /// The coordinate reference system: the name of a WKT definition (`RGF93 v1 / Lambert-93 +
+    /// NGF-IGN69 height`), `GeoTIFF keys` for the older encoding, or `None` where none is given.
+    pub crs: Option<String>,
+    /// The names of the extra bytes dimensions (the `LASF_Spec` record 4 descriptors).
+    pub extra_dimensions: Vec<String>,
+    /// Each VLR and EVLR as `user_id record_id: description`.
+    pub records: Vec<String>,
+}
+
+/// Reads the header of a LAS / LAZ file (no points).
+pub fn describe(path: &Path) -> Result<LasHeader> {
+    let (file, file_len, _) = open_checked(path)?;
+    let reader = Reader::new(BufReader::new(file)).map_err(|e| metadata_error(path, file_len, e))?;
+    let h = reader.header();
+    let t = h.transforms();
+    let records: Vec<&las::Vlr> = h.vlrs().iter().chain(h.evlrs()).collect();
+    let text = |data: &[u8]| String::from_utf8_lossy(data).trim_end_matches('\0').trim().to_string();
+    let wkt = records.iter().find(|v| v.user_id == "LASF_Projection" && v.record_id == 2112).map(|v| text(&v.data));
+    let crs = match wkt {
+        Some(w) => Some(wkt_name(&w).unwrap_or(w)),
+        None => records
+            .iter()
+            .any(|v| v.user_id == "LASF_Projection" && v.record_id == 34735)
+            .then(|| "GeoTIFF keys".to_string()),
+    };
+    // Extra bytes descriptors: 192 bytes each, the name at bytes 4..36.
+    let extra_dimensions = records
+        .iter()
+        .filter(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
+        .flat_map(|v| v.data.chunks_exact(192).map(|d| text(&d[4..36])))
+        .collect();
+    Ok(LasHeader {
+        version: h.version().to_string(),
+        point_format: h.point_format().to_u8().unwrap_or(u8::MAX),
+        compressed: h.point_format().is_compressed,
+        scale: [t.x.scale, t.y.scale, t.z.scale],
+        offset: [t.x.offset, t.y.offset, t.z.offset],
+        crs,
+        extra_dimensions,
+        records: records.iter().map(|v| format!("{} {}: {}", v.user_id, v.record_id, v.description)).collect(),
+    })
+}
+
+/// The name a WKT definition gives its outermost system: `COMPD_CS["name", ...` or `PROJCS["name"`.
+fn wkt_name(wkt: &str) -> Option<String> {
+    let open = wkt.find("[\"")?;
+    let rest = &wkt[open + 2..];
+    Some(rest[..rest.find('"')?].to_string())
 }
 
 #[cfg(test)]
@@ -683,65 +747,4 @@ mod tests {
             }
         }
     }
-}
-
-/// What a LAS / LAZ header says beyond the points: for `gidseg info`.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct LasHeader {
-    /// `1.4`.
-    pub version: String,
-    pub point_format: u8,
-    pub compressed: bool,
-    pub scale: [f64; 3],
-    pub offset: [f64; 3],
-    /// The coordinate reference system: the name of a WKT definition (`RGF93 v1 / Lambert-93 +
-    /// NGF-IGN69 height`), `GeoTIFF keys` for the older encoding, or `None` where none is given.
-    pub crs: Option<String>,
-    /// The names of the extra bytes dimensions (the `LASF_Spec` record 4 descriptors).
-    pub extra_dimensions: Vec<String>,
-    /// Each VLR and EVLR as `user_id record_id: description`.
-    pub records: Vec<String>,
-}
-
-/// Reads the header of a LAS / LAZ file (no points).
-pub fn describe(path: &Path) -> Result<LasHeader> {
-    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
-    preflight(path, &mut file, file_len)?;
-    let reader = Reader::new(BufReader::new(file)).map_err(|e| metadata_error(path, file_len, e))?;
-    let h = reader.header();
-    let t = h.transforms();
-    let records: Vec<&las::Vlr> = h.vlrs().iter().chain(h.evlrs()).collect();
-    let text = |data: &[u8]| String::from_utf8_lossy(data).trim_end_matches('\0').trim().to_string();
-    let wkt = records.iter().find(|v| v.user_id == "LASF_Projection" && v.record_id == 2112).map(|v| text(&v.data));
-    let crs = match wkt {
-        Some(w) => Some(wkt_name(&w).unwrap_or(w)),
-        None => records
-            .iter()
-            .any(|v| v.user_id == "LASF_Projection" && v.record_id == 34735)
-            .then(|| "GeoTIFF keys".to_string()),
-    };
-    // Extra bytes descriptors: 192 bytes each, the name at bytes 4..36.
-    let extra_dimensions = records
-        .iter()
-        .filter(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
-        .flat_map(|v| v.data.chunks_exact(192).map(|d| text(&d[4..36])))
-        .collect();
-    Ok(LasHeader {
-        version: h.version().to_string(),
-        point_format: h.point_format().to_u8().unwrap_or(u8::MAX),
-        compressed: h.point_format().is_compressed,
-        scale: [t.x.scale, t.y.scale, t.z.scale],
-        offset: [t.x.offset, t.y.offset, t.z.offset],
-        crs,
-        extra_dimensions,
-        records: records.iter().map(|v| format!("{} {}: {}", v.user_id, v.record_id, v.description)).collect(),
-    })
-}
-
-/// The name a WKT definition gives its outermost system: `COMPD_CS["name", ...` or `PROJCS["name"`.
-fn wkt_name(wkt: &str) -> Option<String> {
-    let open = wkt.find("[\"")?;
-    let rest = &wkt[open + 2..];
-    Some(rest[..rest.find('"')?].to_string())
 }

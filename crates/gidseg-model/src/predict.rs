@@ -131,15 +131,8 @@ impl Predictor {
                 let sample = sample_uniform(scan.len(), n_v, rng);
                 let voxel = voxel_order(sample.voxel);
                 let pred = sample_logits(&self.net, scan, &voxel, &self.device)?.argmax(1)?.to_vec1::<u32>()?;
-                // Drawn with replacement where the scan has fewer voxels than N_v: keep each once.
-                let (mut v, mut c) = (Vec::with_capacity(voxel.len()), Vec::with_capacity(voxel.len()));
-                for (&vx, &p) in voxel.iter().zip(&pred) {
-                    if v.last() != Some(&vx) {
-                        v.push(vx);
-                        c.push(p as u16);
-                    }
-                }
-                Ok((v, c))
+                let rows = first_of_each(&voxel);
+                Ok((rows.iter().map(|&r| voxel[r]).collect(), rows.iter().map(|&r| pred[r] as u16).collect()))
             }
         }
     }
@@ -169,14 +162,11 @@ impl Predictor {
                 let voxel = voxel_order(sample_uniform(scan.len(), n_v, rng).voxel);
                 let logits = sample_logits(&self.net, scan, &voxel, &self.device)?;
                 let prob = candle_nn::ops::softmax(&logits, 1)?.to_vec2::<f32>()?;
-                let (mut v, mut p) = (Vec::with_capacity(voxel.len()), Vec::with_capacity(voxel.len() * classes));
-                for (&vx, row) in voxel.iter().zip(&prob) {
-                    if v.last() != Some(&vx) {
-                        v.push(vx);
-                        p.extend_from_slice(row);
-                    }
-                }
-                Ok((v, p))
+                let rows = first_of_each(&voxel);
+                Ok((
+                    rows.iter().map(|&r| voxel[r]).collect(),
+                    rows.iter().flat_map(|&r| prob[r].iter().copied()).collect(),
+                ))
             }
         }
     }
@@ -277,6 +267,12 @@ impl Predictor {
     pub fn raw_labels(&self, classes: &[u16]) -> Vec<u32> {
         classes.iter().map(|&c| if c == IGNORE { 0 } else { self.schema.raw_of_class(c) }).collect()
     }
+}
+
+/// The rows of a sample in voxel order that hold each voxel first: a sample drawn with replacement
+/// (a scan of fewer voxels than N_v) holds some voxels more than once, each predicted once.
+fn first_of_each(voxel: &[u32]) -> Vec<usize> {
+    (0..voxel.len()).filter(|&r| r == 0 || voxel[r] != voxel[r - 1]).collect()
 }
 
 /// The built-in schema whose classes are `names` (a checkpoint from a config without a schema).

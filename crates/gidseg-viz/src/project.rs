@@ -76,10 +76,15 @@ fn xy_bounds(cloud: &PointCloud) -> Option<([f64; 2], [f64; 2])> {
     (min[0] <= max[0]).then_some((min, max))
 }
 
+/// Whether xy bounds hold the frame's origin, where a scan's sensor stands.
+fn holds_origin((min, max): &([f64; 2], [f64; 2])) -> bool {
+    (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0)
+}
+
 /// Whether the sensor (the frame's origin) lies within a cloud's xy bounds: a scan seen from its
 /// sensor, not an airborne tile or a map in world coordinates.
 pub fn holds_sensor(cloud: &PointCloud) -> bool {
-    xy_bounds(cloud).is_some_and(|(min, max)| (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0))
+    xy_bounds(cloud).is_some_and(|b| holds_origin(&b))
 }
 
 impl BevView {
@@ -93,14 +98,10 @@ impl BevView {
     /// area (an airborne tile of 10 points a square metre at 0.3 m a pixel), 64 to 2048, each drawn
     /// as a block large enough for a panel of [`Self::TILE_PANEL`] picture pixels.
     pub fn around(cloud: &PointCloud, half_extent: Option<f64>, pixels: Option<u32>) -> BevView {
-        let Some((min, max)) = xy_bounds(cloud) else {
+        let Some((min, max)) = xy_bounds(cloud).filter(|b| !holds_origin(b)) else {
             let half_extent = half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT);
             return BevView { center: [0.0; 2], half_extent, pixels: pixels.unwrap_or(Self::SENSOR_PIXELS), scale: 1 };
         };
-        if (0..2).all(|a| min[a] <= 0.0 && max[a] >= 0.0) {
-            let half_extent = half_extent.unwrap_or(Self::SENSOR_HALF_EXTENT);
-            return BevView { center: [0.0; 2], half_extent, pixels: pixels.unwrap_or(Self::SENSOR_PIXELS), scale: 1 };
-        }
         let center = [(min[0] + max[0]) / 2.0, (min[1] + max[1]) / 2.0];
         let half = half_extent.unwrap_or(((max[0] - min[0]).max(max[1] - min[1]) / 2.0 * 1.02).max(1.0));
         let Some(pixels) = pixels else {

@@ -100,12 +100,14 @@ pub struct RenderSummary {
     pub view: ViewArg,
 }
 
-fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
+/// `input_schema`: the schema of the checkpoint that wrote the input, where the input is itself a
+/// prediction shown alone (see [`render_picture`]).
+fn schema_name(args: &RenderArgs, own_labels: bool, input_schema: Option<String>) -> Result<String> {
     if let Some(s) = &args.schema {
         return Ok(s.clone());
     }
-    let prediction = args.pred.as_deref().or(input_is_prediction(args, own_labels).then_some(args.input.as_path()));
-    if let Some((name, _)) = prediction.and_then(super::predict::prediction_schema) {
+    let pred_schema = args.pred.as_deref().and_then(super::predict::prediction_schema).map(|(name, _)| name);
+    if let Some(name) = pred_schema.or(input_schema) {
         return Ok(name);
     }
     let from = args.labels.as_deref().or(args.pred.as_deref()).or(own_labels.then_some(args.input.as_path()));
@@ -117,12 +119,9 @@ fn schema_name(args: &RenderArgs, own_labels: bool) -> Result<String> {
 
 /// The view asked for, else the range view for a scan seen from its sensor and the bird's-eye view
 /// for a tile or map without the sensor in it.
-fn view_kind(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> ViewArg {
-    args.view.unwrap_or(if gidseg_viz::project::holds_sensor(cloud) { ViewArg::Range } else { ViewArg::Bev })
-}
-
 fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
-    Ok(match view_kind(args, cloud) {
+    let sensor_view = || if gidseg_viz::project::holds_sensor(cloud) { ViewArg::Range } else { ViewArg::Bev };
+    Ok(match args.view.unwrap_or_else(sensor_view) {
         ViewArg::Range => {
             if args.beams == 0 || args.columns == 0 || args.beams > 1024 || args.columns > 16384 {
                 bail!("--beams must be 1..1024 and --columns 1..16384, not {} and {}", args.beams, args.columns);
@@ -159,19 +158,18 @@ fn view_of(args: &RenderArgs, cloud: &gidseg_io::PointCloud) -> Result<View> {
     })
 }
 
-/// Whether the input cloud is itself a prediction (a LAS / PLY that `gidseg predict` wrote, with
-/// its predict_report.json beside it) shown alone: its labels are then the prediction.
-fn input_is_prediction(args: &RenderArgs, own_labels: bool) -> bool {
-    own_labels && args.pred.is_none() && super::predict::prediction_schema(&args.input).is_some()
-}
-
 /// Reads the inputs, draws, writes the PNG.
 pub fn render_picture(args: &RenderArgs) -> Result<RenderSummary> {
     let cloud = gidseg_io::read_cloud(&args.input)?;
     let own_labels = args.labels.is_none() && cloud.labels.is_some();
-    let schema = LabelSchema::load(&schema_name(args, own_labels)?)?;
+    // A cloud that `gidseg predict` wrote (its predict_report.json beside it) shown alone: its
+    // labels are the prediction, read with the schema of the checkpoint that wrote them.
+    let input_schema = (own_labels && args.pred.is_none())
+        .then(|| super::predict::prediction_schema(&args.input).map(|(name, _)| name))
+        .flatten();
+    let as_prediction = input_schema.is_some();
+    let schema = LabelSchema::load(&schema_name(args, own_labels, input_schema)?)?;
     let own = || labels::classes(&schema, &args.input, cloud.labels.as_deref().unwrap_or_default());
-    let as_prediction = input_is_prediction(args, own_labels);
     let truth = match (&args.labels, own_labels && !as_prediction) {
         (Some(path), _) => Some(labels::read_classes(&schema, path, cloud.len())?),
         (None, true) => Some(own()?),
@@ -200,7 +198,7 @@ pub fn render_picture(args: &RenderArgs) -> Result<RenderSummary> {
         grid: view.grid(),
         panels: r.panels.iter().map(|p| p.title.clone()).collect(),
         classes: r.classes.iter().map(|&c| schema.classes()[c as usize].name.clone()).collect(),
-        view: view_kind(args, &cloud),
+        view: if matches!(view, View::Range(_)) { ViewArg::Range } else { ViewArg::Bev },
     })
 }
 
