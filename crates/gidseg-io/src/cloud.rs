@@ -33,6 +33,10 @@ pub struct PointCloud {
     /// Intensity / remission, by convention in [0, 1] where the format allows it.
     pub intensity: Vec<f32>,
     pub rgb: Option<Vec<[u8; 3]>>,
+    /// Near infrared, 0-255 (LAS point formats 8 and 10).
+    pub nir: Option<Vec<u8>>,
+    /// Return number and number of returns of each pulse's point (LAS).
+    pub returns: Option<Vec<[u8; 2]>>,
     pub labels: Option<Vec<u32>>,
 }
 
@@ -89,6 +93,12 @@ impl PointCloud {
         if let Some(rgb) = &mut self.rgb {
             filter(rgb, keep);
         }
+        if let Some(nir) = &mut self.nir {
+            filter(nir, keep);
+        }
+        if let Some(returns) = &mut self.returns {
+            filter(returns, keep);
+        }
         if let Some(labels) = &mut self.labels {
             filter(labels, keep);
         }
@@ -137,6 +147,16 @@ impl PointCloud {
         {
             return Err(format!("{} colours for {n} points", rgb.len()));
         }
+        if let Some(nir) = &self.nir
+            && nir.len() != n
+        {
+            return Err(format!("{} near-infrared values for {n} points", nir.len()));
+        }
+        if let Some(r) = &self.returns
+            && r.len() != n
+        {
+            return Err(format!("{} return numbers for {n} points", r.len()));
+        }
         if let Some(labels) = &self.labels
             && labels.len() != n
         {
@@ -164,6 +184,8 @@ mod tests {
             xyz: vec![[0.0, 0.0, 0.0], [f32::NAN, 1.0, 1.0], [2.0, 2.0, f32::INFINITY], [3.0, 3.0, 3.0]],
             intensity: vec![0.0, 0.1, 0.2, 0.3],
             rgb: Some(vec![[0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]]),
+            nir: None,
+            returns: None,
             labels: Some(vec![10, 11, 12, 13]),
         };
         assert_eq!(c.count_non_finite(), 2);

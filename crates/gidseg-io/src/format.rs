@@ -258,6 +258,8 @@ mod tests {
             xyz: vec![[1.0, 2.0, 3.0], [-1.5, 0.25, 8.0]],
             intensity: vec![0.5, 0.25],
             rgb: Some(vec![[1, 2, 3], [250, 128, 0]]),
+            nir: None,
+            returns: None,
             labels: Some(vec![2, 6]),
         }
     }

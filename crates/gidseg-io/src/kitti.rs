@@ -300,8 +300,8 @@ mod tests {
             origin: [0.0; 3],
             xyz: vec![[1.0, 2.0, 3.0], [-4.0, 5.5, 0.25]],
             intensity: vec![0.5, 0.0],
-            rgb: None,
             labels: Some(vec![crate::pack_label(10, 3), 40]),
+            ..Default::default()
         };
         write_scan(&seq.scan_path("000000"), &cloud).unwrap();
         write_label_file(&seq.label_path("000000"), cloud.labels.as_ref().unwrap()).unwrap();
@@ -338,8 +338,7 @@ mod tests {
     fn label_count_mismatch_is_an_error() {
         let dir = tempfile::tempdir().unwrap();
         let seq = Sequence::new(dir.path(), "00");
-        let cloud =
-            PointCloud { origin: [0.0; 3], xyz: vec![[0.0; 3]; 3], intensity: vec![0.0; 3], rgb: None, labels: None };
+        let cloud = PointCloud { xyz: vec![[0.0; 3]; 3], intensity: vec![0.0; 3], ..Default::default() };
         write_scan(&seq.scan_path("000001"), &cloud).unwrap();
         write_label_file(&seq.label_path("000001"), &[1, 2]).unwrap();
         let err = seq.read_scan_with_labels("000001").unwrap_err().to_string();

@@ -158,16 +158,28 @@ pub fn read(path: &Path) -> Result<PointCloud> {
         return Err(Error::format(path, "inconsistent LAS point counts"));
     }
     let format = *header.point_format();
+    let units = crs_units(header);
+    if units.geographic {
+        return Err(Error::format(
+            path,
+            "the coordinates are longitude and latitude (a geographic CRS): voxel sizes need a projected CRS in \
+             metres or feet; reproject the file first (e.g. with PDAL's filters.reprojection)",
+        ));
+    }
+    // Work in metres: a CRS in feet is scaled on read (prediction files keep the input's coordinates).
+    let m = units.metres_per_unit();
     // Never trust the header's count for allocation; uncompressed files were checked against their size.
     let capacity = if format.is_compressed { promised.min(file_len / 2) } else { promised } as usize;
     let mut cloud = PointCloud::with_capacity(capacity);
     let mut labels = Vec::with_capacity(capacity);
     let mut rgb16: Vec<[u16; 3]> = Vec::new();
+    let mut nir16: Vec<u16> = Vec::new();
+    let mut returns: Vec<[u8; 2]> = Vec::with_capacity(capacity);
     // Projected coordinates (hundreds of km) lose centimetres in f32: keep them relative to an f64
     // origin, the header's minimum corner rounded to a metre.
     let b = header.bounds();
-    cloud.origin = [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()].map(|v| if v.is_finite() { v } else { 0.0 });
-    let o = cloud.origin;
+    let o = [b.min.x.floor(), b.min.y.floor(), b.min.z.floor()].map(|v| if v.is_finite() { v } else { 0.0 });
+    cloud.origin = [o[0] * m[0], o[1] * m[1], o[2] * m[2]];
     let mut pd = PointDataBuilder::new().for_header(header).build();
     let mut done = 0u64;
     while done < promised {
@@ -182,13 +194,19 @@ pub fn read(path: &Path) -> Result<PointCloud> {
             return Err(crate::format::cut_short(path, "points", promised, done, ""));
         }
         cloud.xyz.extend(
-            pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| [(x - o[0]) as f32, (y - o[1]) as f32, (z - o[2]) as f32]),
+            pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| {
+                [((x - o[0]) * m[0]) as f32, ((y - o[1]) * m[1]) as f32, ((z - o[2]) * m[2]) as f32]
+            }),
         );
         cloud.intensity.extend(pd.intensity().map(|i| f32::from(i) / 65535.0));
         labels.extend(pd.classification().map(u32::from));
         if let Some(colours) = pd.rgb() {
             rgb16.extend(colours.map(|(r, g, b)| [r, g, b]));
         }
+        if let Some(nir) = pd.nir() {
+            nir16.extend(nir);
+        }
+        returns.extend(pd.return_number().zip(pd.number_of_returns()).map(|(r, n)| [r, n]));
         done += got;
     }
     if format.has_color {
@@ -196,6 +214,11 @@ pub fn read(path: &Path) -> Result<PointCloud> {
         let shift = if rgb16.iter().flatten().any(|&c| c > 255) { 8 } else { 0 };
         cloud.rgb = Some(rgb16.iter().map(|c| c.map(|v| (v >> shift) as u8)).collect());
     }
+    if format.has_nir {
+        let shift = if nir16.iter().any(|&c| c > 255) { 8 } else { 0 };
+        cloud.nir = Some(nir16.iter().map(|&v| (v >> shift) as u8).collect());
+    }
+    cloud.returns = Some(returns);
     cloud.labels = Some(labels);
     Ok(cloud)
 }
@@ -514,6 +537,11 @@ pub struct LasHeader {
     /// The coordinate reference system: the name of a WKT definition (`RGF93 v1 / Lambert-93 +
     /// NGF-IGN69 height`), `GeoTIFF keys` for the older encoding, or `None` where none is given.
     pub crs: Option<String>,
+    /// The CRS's linear units as gidseg reads them (`US survey foot (0.304800609601219 m)`): the
+    /// coordinates are scaled to metres on read.
+    pub units: String,
+    /// Metres per coordinate unit of x, y, z.
+    pub metres_per_unit: [f64; 3],
     /// The names of the extra bytes dimensions (the `LASF_Spec` record 4 descriptors).
     pub extra_dimensions: Vec<String>,
     /// Each VLR and EVLR as `user_id record_id: description`.
@@ -542,7 +570,10 @@ pub fn describe(path: &Path) -> Result<LasHeader> {
         .filter(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
         .flat_map(|v| v.data.chunks_exact(192).map(|d| text(&d[4..36])))
         .collect();
+    let units = crs_units(h);
     Ok(LasHeader {
+        units: units.describe(),
+        metres_per_unit: units.metres_per_unit(),
         version: h.version().to_string(),
         point_format: h.point_format().to_u8().unwrap_or(u8::MAX),
         compressed: h.point_format().is_compressed,
@@ -552,6 +583,22 @@ pub fn describe(path: &Path) -> Result<LasHeader> {
         extra_dimensions,
         records: records.iter().map(|v| format!("{} {}: {}", v.user_id, v.record_id, v.description)).collect(),
     })
+}
+
+/// The units of a LAS header's CRS: its WKT record where it has one, else its GeoTIFF keys.
+fn crs_units(h: &las::Header) -> crate::crs::CrsUnits {
+    let records: Vec<&las::Vlr> = h.vlrs().iter().chain(h.evlrs()).collect();
+    let projection = |id: u16| records.iter().find(|v| v.user_id == "LASF_Projection" && v.record_id == id);
+    if let Some(w) = projection(2112) {
+        return crate::crs::units_from_wkt(String::from_utf8_lossy(&w.data).trim_end_matches('\0'));
+    }
+    match projection(34735) {
+        Some(k) => {
+            let keys: Vec<u16> = k.data.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
+            crate::crs::units_from_geotiff_keys(&keys)
+        }
+        None => crate::crs::CrsUnits::default(),
+    }
 }
 
 /// The name a WKT definition gives its outermost system: `COMPD_CS["name", ...` or `PROJCS["name"`.
@@ -572,6 +619,8 @@ mod tests {
             xyz: (0..n).map(|i| [i as f32 * 1.5 - 3.0, 100.25 + i as f32, -7.125 * i as f32]).collect(),
             intensity: (0..n).map(|i| i as f32 / n as f32).collect(),
             rgb: rgb.then(|| (0..n).map(|i| [i as u8, 255 - i as u8, 7]).collect()),
+            nir: None,
+            returns: None,
             labels: Some(labels),
         }
     }

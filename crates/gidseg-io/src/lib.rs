@@ -5,6 +5,7 @@
 
 pub mod atomic;
 pub mod cloud;
+pub mod crs;
 pub mod error;
 pub mod format;
 pub mod kitti;

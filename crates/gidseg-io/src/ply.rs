@@ -817,6 +817,8 @@ mod tests {
             xyz: vec![[1.5, -2.25, 3.125], [0.1, 1e6, -0.0], [f32::MIN_POSITIVE, -7.0, 42.0]],
             intensity: vec![0.0, 0.5, 1.0],
             rgb: Some(vec![[1, 2, 3], [255, 0, 128], [9, 9, 9]]),
+            nir: None,
+            returns: None,
             labels: Some(vec![0, 252, u32::MAX]),
         }
     }

@@ -73,6 +73,8 @@ mod tests {
             xyz: vec![[1.0, -2.0, 3.5], [0.25, 0.5, -0.75]],
             intensity: vec![0.1, 0.9],
             rgb: None,
+            nir: None,
+            returns: None,
             labels: None,
         }
     }

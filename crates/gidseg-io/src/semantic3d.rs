@@ -362,6 +362,8 @@ mod tests {
             xyz: vec![[1.5, -2.25, 3.125], [0.001, 123456.79, -0.0], [1e-7, 3.4e38, -42.0]],
             intensity: vec![intensity_from_raw(-1446.0), intensity_from_raw(2047.0), intensity_from_raw(-2048.0)],
             rgb: Some(vec![[91, 86, 71], [0, 255, 1], [7, 8, 9]]),
+            nir: None,
+            returns: None,
             labels: None,
         }
     }

@@ -167,6 +167,7 @@ fn print_text(info: &Info) {
         println!("scale       {} {} {}", h.scale[0], h.scale[1], h.scale[2]);
         println!("offset      {} {} {}", h.offset[0], h.offset[1], h.offset[2]);
         println!("crs         {}", h.crs.as_deref().unwrap_or("none given"));
+        println!("units       {}", h.units);
         if let (Some(lo), Some(hi)) = (las.intensity_raw_min, las.intensity_raw_max) {
             println!("intensity16 {lo} .. {hi} (as stored)");
         }
