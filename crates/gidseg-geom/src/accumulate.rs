@@ -169,6 +169,16 @@ pub fn accumulate_scans(
         let rel = center_inv.compose(&pose(name)?);
         map.cloud.xyz.extend(scan.xyz.iter().map(|&p| rel.apply_f32(p)));
         map.cloud.intensity.extend_from_slice(&scan.intensity);
+        // An attribute stays only where every scan of the map has it.
+        fn extend<T: Copy>(acc: &mut Option<Vec<T>>, more: &Option<Vec<T>>) {
+            match (acc.as_mut(), more) {
+                (Some(a), Some(m)) => a.extend_from_slice(m),
+                _ => *acc = None,
+            }
+        }
+        extend(&mut map.cloud.rgb, &scan.rgb);
+        extend(&mut map.cloud.nir, &scan.nir);
+        extend(&mut map.cloud.returns, &scan.returns);
         if let Some(labels) = &mut map.cloud.labels {
             match &scan.labels {
                 Some(l) => labels.extend_from_slice(l),

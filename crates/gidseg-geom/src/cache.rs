@@ -21,6 +21,9 @@
 //! | `dense_points` | F32 | [D, 4] | dense voxel centroids and mean intensity |
 //! | `point_voxel` | U32 | [N] | global voxel of each point of the scan / tile, 4294967295 = cropped away |
 //! | `point_index` | U32 | [N] | tiles only: each tile point's index in its source file |
+//! | `feature_rgb` | F32 | [M, 3] | where the source has colour: the voxel's mean R, G, B / 255 |
+//! | `feature_nir` | F32 | [M, 1] | where it has near infrared: the mean / 255 |
+//! | `feature_returns` | F32 | [M, 2] | where it has return numbers: see [`crate::features::Feature::Returns`] |
 //!
 //! Metadata (`__metadata__`): `format`, `config_hash`, `unit`, `sources` (JSON of [`SourceStamp`]s),
 //! `schema`, `classes` (count), `points`, `voxels`, `offset` (JSON x, y, z: where the entry's origin
@@ -38,6 +41,7 @@
 
 use crate::config::{CACHE_FORMAT_VERSION, Config};
 use crate::error::{Error, Result};
+use crate::features::Feature;
 use crate::prepare::{PreparedScan, Tiling, prepare_unit};
 use crate::sparse::write_sparse_file;
 use crate::units::{Dataset, Unit, UnitKind, schema_for};
@@ -426,6 +430,12 @@ fn write_entry(
     if let Some(idx) = point_index {
         tensors.push(("point_index", Dtype::U32, vec![idx.len()], bytes(idx)));
     }
+    let names: Vec<String> = Feature::ALL.iter().map(|f| format!("feature_{}", f.name())).collect();
+    for (f, name) in Feature::ALL.into_iter().zip(&names) {
+        if let Some(v) = p.features.get(f) {
+            tensors.push((name.as_str(), Dtype::F32, vec![m, f.width()], bytes(v)));
+        }
+    }
     let views: Vec<(&str, TensorView)> = tensors
         .iter()
         .map(|(n, d, s, b)| Ok((*n, TensorView::new(*d, s.clone(), b).map_err(|e| Error::cache(path, e.to_string()))?)))
@@ -497,7 +507,17 @@ impl Entry {
             point_voxel: u32s(get("point_voxel", Dtype::U32)?.1),
             dense_xyz,
             dense_intensity,
+            features: Default::default(),
         };
+        let mut scan = scan;
+        for f in Feature::ALL {
+            if let Ok(t) = st.tensor(&format!("feature_{}", f.name())) {
+                if t.dtype() != Dtype::F32 || t.shape() != [m, f.width()] {
+                    return Err(bad(format!("tensor feature_{} is not F32 [{m}, {}]", f.name(), f.width())));
+                }
+                scan.features.set(f, Some(f32s(t.data())));
+            }
+        }
         if scan.labels.len() != m || scan.dist2.len() != m * k || scan.pim.len() != m * scan.pim_dim() {
             return Err(bad("tensor shapes disagree".into()));
         }

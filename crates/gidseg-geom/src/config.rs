@@ -21,6 +21,8 @@
 //! gammas = [400.0, 100.0, 25.0, 6.25]   # 1/r^2 for r = 0.05, 0.1, 0.2, 0.4 m
 //! [sparse]
 //! ratio = 0.05          # of the labelled points of each class; 1.0 = dense labels
+//! mode = "uniform"      # or "scribble" (strokes), "click" (a click on every segment), same budget
+//! brush = 0.2           # metres: a scribble's half-width, a click's radius
 //! # labels_dir = "my_sparse"   # user-made sparse .label files instead (0 = unlabelled)
 //! export = false        # write the annotations used as .label files under the cache's sparse/
 //! [labels]
@@ -38,7 +40,7 @@ use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
 /// Bumped whenever the cache's content changes for the same config, so old entries are redone.
-pub const CACHE_FORMAT_VERSION: u32 = 1;
+pub const CACHE_FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -155,11 +157,22 @@ pub struct SparseConfig {
     /// Also write the annotations used as `.label` files (raw label where annotated, 0 elsewhere)
     /// under the cache's `sparse/`, in the dataset's layout, for other tools to train on the same split.
     pub export: bool,
+    /// How the `ratio` is drawn: uniformly random points (the paper's), scribbles or clicks (see
+    /// [`crate::sparse::SparseMode`]).
+    pub mode: crate::sparse::SparseMode,
+    /// Metres: a scribble's half-width and a click's radius.
+    pub brush: f32,
 }
 
 impl Default for SparseConfig {
     fn default() -> Self {
-        SparseConfig { ratio: 0.05, labels_dir: None, export: false }
+        SparseConfig {
+            ratio: 0.05,
+            labels_dir: None,
+            export: false,
+            mode: crate::sparse::SparseMode::Uniform,
+            brush: 0.2,
+        }
     }
 }
 
@@ -233,6 +246,9 @@ impl Config {
         }
         if !(self.sparse.ratio > 0.0 && self.sparse.ratio <= 1.0) {
             return Err(format!("sparse.ratio must lie in (0, 1], got {}", self.sparse.ratio));
+        }
+        if !(self.sparse.brush.is_finite() && self.sparse.brush > 0.0) {
+            return Err(format!("sparse.brush must be a positive number of metres, got {}", self.sparse.brush));
         }
         Ok(())
     }

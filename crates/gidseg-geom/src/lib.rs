@@ -19,6 +19,7 @@ pub mod broadcast;
 pub mod cache;
 pub mod config;
 pub mod error;
+pub mod features;
 pub mod neighbors;
 pub mod pim;
 pub mod prepare;

@@ -7,10 +7,11 @@
 use crate::accumulate::{Tile, accumulate_scans, tile_submaps, tile_windows};
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::features::VoxelFeatures;
 use crate::neighbors::{NeighborGrid, radius_knn};
 use crate::pim::PointIdentity;
 use crate::sparse::read_sparse_file;
-use crate::sparse::{point_ranks, sample_sparse, voxel_targets};
+use crate::sparse::{SparseMode, point_ranks, sample_clicks, sample_scribbles, sample_sparse, voxel_targets};
 use crate::units::{Dataset, Unit, UnitKind, user_sparse_path};
 use crate::voxel::VoxelGrid;
 use gidseg_io::LabelSchema;
@@ -54,6 +55,8 @@ pub struct PreparedScan {
     /// Dense (0.1 m) voxel centroids and mean intensities, what `nbr_idx` points into.
     pub dense_xyz: Vec<[f32; 3]>,
     pub dense_intensity: Vec<f32>,
+    /// Per-voxel means of the optional attributes the source carries (colour, NIR, returns).
+    pub features: VoxelFeatures,
 }
 
 impl PreparedScan {
@@ -122,6 +125,7 @@ pub fn prepare(map: &LocalMap, cfg: &Config, name: &str) -> Result<PreparedScan>
     let nb = radius_knn(&grid, &global.centroids, k, cfg.neighbors.radius);
     let identity = PointIdentity::new(cfg.pim.gammas.clone());
     let pim = identity.features(&nb.d2, k);
+    let features = VoxelFeatures::average(cloud, &keep, &global.point_voxel, global.len());
     let mut point_voxel = vec![NO_VOXEL; map.center_points];
     for (kept, &i) in keep.iter().enumerate() {
         if (i as usize) < map.center_points {
@@ -144,16 +148,23 @@ pub fn prepare(map: &LocalMap, cfg: &Config, name: &str) -> Result<PreparedScan>
         point_voxel,
         dense_xyz: dense.centroids,
         dense_intensity: dense.intensity,
+        features,
     })
 }
 
-/// The sparse annotation of a scan's points from its dense classes, by the config's ratio.
-pub fn sparse_annotation(classes: &[u16], cfg: &Config, scan: &str) -> Vec<u16> {
+/// The sparse annotation of a scan's points (at `xyz`) from its dense classes, by the config's
+/// ratio and mode.
+pub fn sparse_annotation(classes: &[u16], xyz: &[[f32; 3]], cfg: &Config, scan: &str) -> Vec<u16> {
     if cfg.sparse.ratio >= 1.0 {
         return classes.to_vec();
     }
     let ranks = point_ranks(classes.len(), &mut annotation_rng(cfg.seed, scan));
-    sample_sparse(classes, &ranks, cfg.sparse.ratio)
+    let (ratio, brush) = (cfg.sparse.ratio, cfg.sparse.brush);
+    match cfg.sparse.mode {
+        SparseMode::Uniform => sample_sparse(classes, &ranks, ratio),
+        SparseMode::Scribble => sample_scribbles(classes, xyz, &ranks, ratio, brush),
+        SparseMode::Click => sample_clicks(classes, xyz, &ranks, ratio, brush),
+    }
 }
 
 /// Maps a scan's raw labels to classes (errors name `label_path`) and picks its annotation: the
@@ -161,7 +172,7 @@ pub fn sparse_annotation(classes: &[u16], cfg: &Config, scan: &str) -> Vec<u16> 
 /// seeded ratio sample; none at all where `annotate` is false (prediction).
 fn classes_and_sparse(
     raw: Option<&[u32]>,
-    n: usize,
+    xyz: &[[f32; 3]],
     label_path: &Path,
     schema: &LabelSchema,
     cfg: &Config,
@@ -171,12 +182,13 @@ fn classes_and_sparse(
 ) -> Result<(Vec<u16>, Vec<u16>)> {
     let classes = match raw {
         Some(raw) => schema.map_labels(label_path, raw)?,
-        None => vec![IGNORE; n],
+        None => vec![IGNORE; xyz.len()],
     };
+    let n = xyz.len();
     let sparse = match user_sparse_path(cfg, dataset, id) {
         _ if !annotate => vec![IGNORE; n],
         Some(p) => read_sparse_file(&p, n, schema)?,
-        None if raw.is_some() => crate::prepare::sparse_annotation(&classes, cfg, id),
+        None if raw.is_some() => crate::prepare::sparse_annotation(&classes, xyz, cfg, id),
         None => vec![IGNORE; n],
     };
     Ok((classes, sparse))
@@ -261,7 +273,7 @@ fn read_file_unit(
     let cloud = read_unit_cloud(path, labels, with_labels)?;
     let label_path = labels.map_or(path, |l| l.as_path());
     let (classes, sparse) =
-        classes_and_sparse(cloud.labels.as_deref(), cloud.len(), label_path, schema, cfg, dataset, id, with_labels)?;
+        classes_and_sparse(cloud.labels.as_deref(), &cloud.xyz, label_path, schema, cfg, dataset, id, with_labels)?;
     Ok((cloud, classes, sparse))
 }
 
@@ -290,8 +302,9 @@ pub fn prepare_unit(
             for (name, &n) in map.scans.iter().zip(&map.scan_points) {
                 let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
                 let scan_id = format!("{}/{name}", seq.id);
+                let xyz = &map.cloud.xyz[at..at + n];
                 let (c, s) =
-                    classes_and_sparse(raw, n, &seq.label_path(name), schema, cfg, dataset, &scan_id, with_labels)?;
+                    classes_and_sparse(raw, xyz, &seq.label_path(name), schema, cfg, dataset, &scan_id, with_labels)?;
                 if at == 0 {
                     annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
                 }
@@ -400,6 +413,9 @@ fn tile_cloud(cloud: &PointCloud, tile: &Tile) -> (PointCloud, [f64; 3]) {
             })
             .collect(),
         intensity: tile.points.iter().map(|&i| cloud.intensity[i as usize]).collect(),
+        rgb: cloud.rgb.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
+        nir: cloud.nir.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
+        returns: cloud.returns.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
         ..Default::default()
     };
     (sub, std::array::from_fn(|a| cloud.origin[a] + c[a] as f64))
@@ -439,7 +455,7 @@ mod tests {
     fn a_prepared_scan_has_consistent_shapes_and_labels() {
         let (cloud, classes) = scene();
         let cfg = Config::default();
-        let sparse = sparse_annotation(&classes, &cfg, "00/000000");
+        let sparse = sparse_annotation(&classes, &cloud.xyz, &cfg, "00/000000");
         let map =
             LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&sparse), center_points: cloud.len() };
         let p = prepare(&map, &cfg, "scene").unwrap();
@@ -463,7 +479,8 @@ mod tests {
     fn annotations_are_seeded_by_scan_name() {
         let classes: Vec<u16> = (0..5000).map(|i| (i % 3) as u16).collect();
         let cfg = Config::default();
-        assert_eq!(sparse_annotation(&classes, &cfg, "a"), sparse_annotation(&classes, &cfg, "a"));
-        assert_ne!(sparse_annotation(&classes, &cfg, "a"), sparse_annotation(&classes, &cfg, "b"));
+        let xyz: &Vec<[f32; 3]> = &(0..5000).map(|i| [i as f32 * 0.01, 0.0, 0.0]).collect();
+        assert_eq!(sparse_annotation(&classes, xyz, &cfg, "a"), sparse_annotation(&classes, xyz, &cfg, "a"));
+        assert_ne!(sparse_annotation(&classes, xyz, &cfg, "a"), sparse_annotation(&classes, xyz, &cfg, "b"));
     }
 }

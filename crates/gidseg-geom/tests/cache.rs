@@ -266,3 +266,70 @@ fn a_las_tiles_own_partial_classification_is_its_sparse_labels_at_ratio_one() {
     // Every annotated voxel holds a classified point: at most as many as there are, and some.
     assert!(annotated > 0 && annotated <= classified, "{annotated} annotated voxels for {classified} points");
 }
+
+#[test]
+fn an_ign_tiles_colour_nir_and_returns_reach_its_voxels_and_read_back() {
+    let tile = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/las/ign/test_data_77055_627760_LA93_IGN69.laz");
+    if !tile.is_file() {
+        eprintln!("skipped: {} is missing", tile.display());
+        return;
+    }
+    let cloud = gidseg_io::read_cloud(&tile).unwrap();
+    assert_eq!(cloud.len(), 60653);
+    let (rgb, nir, returns) =
+        (cloud.rgb.as_ref().unwrap(), cloud.nir.as_ref().unwrap(), cloud.returns.as_ref().unwrap());
+    assert_eq!((rgb.len(), nir.len(), returns.len()), (60653, 60653, 60653));
+    // These tiles are point format 8 with their colour and infrared fields left at zero (as laspy
+    // reads them too); PDAL's sample of the same format carries real ones, 16-bit, read as 8-bit.
+    assert!(rgb.iter().all(|c| c == &[0, 0, 0]) && nir.iter().all(|&v| v == 0));
+    let pdal = gidseg_io::read_cloud(&tile.parent().unwrap().join("../las_with_several_extra_byte_bloc.laz")).unwrap();
+    let (prgb, pnir) = (pdal.rgb.as_ref().unwrap(), pdal.nir.as_ref().unwrap());
+    assert_eq!((prgb.len(), pnir.len()), (697721, 697721));
+    // Maxima 64256 (red) and 59136 (NIR) as stored, shifted to 8 bits.
+    assert_eq!((prgb.iter().map(|c| c[0]).max(), pnir.iter().max()), (Some(251), Some(&231)));
+    assert!(returns.iter().all(|&[r, n]| r >= 1 && r <= n), "a return number beyond its pulse");
+    assert!(returns.iter().any(|&[_, n]| n > 1), "no multiple returns in a tile with trees");
+
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out) = (dir.path().join("tiles"), dir.path().join("cache"));
+    std::fs::create_dir_all(&root).unwrap();
+    std::fs::copy(&tile, root.join("t.laz")).unwrap();
+    let mut cfg = Config::default();
+    cfg.labels.schema = Some("asprs".into());
+    cfg.accumulate.submap = [40.0, 40.0, 40.0];
+    let units = units::discover(Dataset::Las, &root, None, &cfg).unwrap();
+    let s = cache::run(&units, Dataset::Las, &cfg, &out, &|_| {}).unwrap();
+    assert_eq!(s.failed.len(), 0, "{:?}", s.failed);
+    let manifest = Manifest::read(&out).unwrap();
+    for f in &manifest.entries["t"].files {
+        let e = Entry::read(&out.join(f)).unwrap();
+        let m = e.len();
+        let feats = &e.scan.features;
+        assert_eq!(feats.present().len(), 3, "{f}");
+        assert!(feats.check_len(m).is_ok());
+        let all: Vec<f32> = [feats.rgb.as_ref(), feats.nir.as_ref(), feats.returns.as_ref()]
+            .into_iter()
+            .flatten()
+            .flatten()
+            .copied()
+            .collect();
+        assert!(all.iter().all(|v| (0.0..=1.0).contains(v)), "{f}: a feature outside [0, 1]");
+        // Ground is a pulse's last return (return number / number of returns near 1); the crowns
+        // of trees return first.
+        let ratio = |class: u16| {
+            let v: Vec<f32> =
+                (0..m).filter(|&i| e.scan.labels[i] == class).map(|i| feats.returns.as_ref().unwrap()[2 * i]).collect();
+            v.iter().sum::<f32>() / v.len().max(1) as f32
+        };
+        // asprs classes in schema order: ground 0, low / medium / high vegetation 1-3.
+        if e.scan.labels.iter().filter(|&&l| l == 3).count() > 50 {
+            assert!(
+                ratio(0) > 0.95 && ratio(0) > ratio(3) + 0.1,
+                "{f}: ground {} vs high vegetation {}",
+                ratio(0),
+                ratio(3)
+            );
+        }
+    }
+}

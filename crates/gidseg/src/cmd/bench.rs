@@ -152,7 +152,7 @@ fn network(args: NetBenchArgs, train: bool) -> Result<()> {
     cloud.drop_non_finite();
     // Timing does not depend on the labels: six synthetic classes by height, 5 % annotated.
     let classes: Vec<u16> = cloud.xyz.iter().map(|p| ((p[2] + 2.0).max(0.0) as u16).min(5)).collect();
-    let sparse = sparse_annotation(&classes, &cfg.preprocess, "bench");
+    let sparse = sparse_annotation(&classes, &cloud.xyz, &cfg.preprocess, "bench");
     let map = LocalMap { cloud: &cloud, classes: Some(&classes), sparse: Some(&sparse), center_points: cloud.len() };
     let scan = prepare(&map, &cfg.preprocess, &args.scan.display().to_string())?;
     debug_assert!(scan.targets.iter().any(|&t| t != IGNORE));
