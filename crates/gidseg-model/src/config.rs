@@ -1,5 +1,6 @@
 //! The network's configuration: every number of the paper a key, with the paper's defaults.
 
+use gidseg_geom::features::Feature;
 use serde::{Deserialize, Serialize};
 
 /// Which architecture a run trains: GIDSeg or one of the paper's point-based baselines, all on the
@@ -193,6 +194,18 @@ pub struct ModelConfig {
     pub discriminator_hidden: Vec<usize>,
     /// Upper bound of the uniform noise that D sees as real (paper: 1e-3).
     pub noise_sigma: f64,
+    /// The constraint on the generated point identity (read with `discriminator = true`): "gan",
+    /// the paper's discriminator judging `delta` against the noise; or "l2", the control, a plain
+    /// reconstruction loss mean(delta^2) with no discriminator. Its weight is `train.lambda_adv`.
+    pub ccd_loss: CcdLoss,
+    /// Initialisation of the decoder's layers (Recons, Seg, generator, D): "torch", PyTorch's
+    /// default U(+-1/sqrt(fan_in)); or "kaiming", Kaiming-uniform for the LeakyReLU, as the
+    /// baselines (a stack without normalisation then keeps its signal's scale).
+    pub init: InitKind,
+    /// Width of a global context feature in the decoder (0: none, the paper's decoder): a layer
+    /// on the GSM features, max-pooled over the sample, read by the first Recons MLP beside each
+    /// point's F_HGD (DGCNN's global embedding; not in the paper).
+    pub global_context: usize,
     /// Negative slope of every LeakyReLU (DGCNN's 0.2).
     pub leaky_slope: f64,
     /// Dropout before the last two Seg MLPs while training. Not in the paper; DGCNN's head uses 0.5,
@@ -200,6 +213,10 @@ pub struct ModelConfig {
     pub dropout: f64,
     /// Divisor of the sensor-frame xyz fed to the first EdgeConv, so inputs are O(1).
     pub xyz_scale: f64,
+    /// Optional input features read beside x, y, z and intensity, each voxel's mean normalised to
+    /// [0, 1]: "rgb", "nir", "returns" (see [`Feature`]). Every training entry must carry them,
+    /// and prediction refuses a file without them.
+    pub features: Vec<Feature>,
     /// Normalisation after each EdgeConv's neighbourhood max and each Recons MLP. Not in the paper
     /// (DGCNN uses BatchNorm). "layer" is a per-point LayerNorm after the max, which keeps the
     /// decomposed EdgeConv exact; it fitted one real scan worse (80 % vs 91 % in the same steps), so
@@ -209,6 +226,24 @@ pub struct ModelConfig {
     pub dgcnn: DgcnnConfig,
     pub pointnet: PointNetConfig,
     pub pointnet2: PointNet2Config,
+}
+
+/// See [`ModelConfig::ccd_loss`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum CcdLoss {
+    #[default]
+    Gan,
+    L2,
+}
+
+/// See [`ModelConfig::init`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum InitKind {
+    #[default]
+    Torch,
+    Kaiming,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -234,9 +269,13 @@ impl Default for ModelConfig {
             discriminator: true,
             discriminator_hidden: vec![64, 16],
             noise_sigma: 1e-3,
+            ccd_loss: CcdLoss::Gan,
+            init: InitKind::Torch,
+            global_context: 0,
             leaky_slope: 0.2,
             dropout: 0.3,
             xyz_scale: 10.0,
+            features: Vec::new(),
             norm: NormKind::None,
             dgcnn: DgcnnConfig::default(),
             pointnet: PointNetConfig::default(),
@@ -246,8 +285,13 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
-    /// Input channels of the first EdgeConv: x, y, z, intensity.
+    /// Input channels every network reads: x, y, z, intensity.
     pub const INPUT_CHANNELS: usize = 4;
+
+    /// Input channels of this configuration: x, y, z, intensity and the optional features.
+    pub fn input_channels(&self) -> usize {
+        Self::INPUT_CHANNELS + gidseg_geom::features::width(&self.features)
+    }
 
     /// Width of the PIM features the network reads (0 without PIM, and for the baselines).
     pub fn pim_dim(&self) -> usize {
@@ -269,7 +313,8 @@ impl ModelConfig {
         self.model == ModelKind::Gidseg && self.pim
     }
 
-    /// Whether the network has the point-identity generator and its discriminator.
+    /// Whether the network has the point-identity generator (and, with `ccd_loss = "gan"`, its
+    /// discriminator).
     pub fn uses_discriminator(&self) -> bool {
         self.model == ModelKind::Gidseg && self.discriminator
     }
@@ -290,6 +335,10 @@ impl ModelConfig {
         }
         if self.recons.is_empty() {
             return Err("model.recons needs at least one layer".into());
+        }
+        if let Some(f) = self.features.iter().enumerate().find_map(|(i, f)| self.features[..i].contains(f).then_some(f))
+        {
+            return Err(format!("model.features names {} twice", f.name()));
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err("model.dropout must lie in [0, 1)".into());

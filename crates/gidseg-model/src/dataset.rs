@@ -56,7 +56,7 @@ pub fn gather_sample(
     augment: Option<(&Augment, &mut ChaCha8Rng)>,
 ) -> SampleRows {
     let mut rows = SampleRows {
-        points: Vec::with_capacity(idx.len() * 4),
+        points: Vec::with_capacity(idx.len() * cfg.input_channels()),
         pim: Vec::with_capacity(idx.len() * scan.pim_dim()),
         dist2: Vec::with_capacity(idx.len() * scan.k),
         targets: Vec::with_capacity(idx.len()),
@@ -89,24 +89,48 @@ pub fn gather_sample(
             pz += jitter * gaussian(r);
         }
         rows.points.extend([(px * inv) as f32, (py * inv) as f32, (pz * inv) as f32, scan.intensity[i]]);
+        scan.features.push_row(&cfg.features, i, &mut rows.points);
         let w = scan.pim_dim();
-        rows.pim.extend_from_slice(&scan.pim[i * w..(i + 1) * w]);
-        rows.dist2.extend_from_slice(&scan.dist2[i * scan.k..(i + 1) * scan.k]);
+        let (pim, dist2) = (&scan.pim[i * w..(i + 1) * w], &scan.dist2[i * scan.k..(i + 1) * scan.k]);
+        if scale == 1.0 {
+            rows.pim.extend_from_slice(pim);
+            rows.dist2.extend_from_slice(dist2);
+        } else {
+            // The dense neighbours scale with the points: d^2 by s^2, exp(-gamma d^2) to its s^2-th power.
+            let s2 = (scale * scale) as f32;
+            rows.pim.extend(pim.iter().map(|f| f.powf(s2)));
+            rows.dist2.extend(dist2.iter().map(|d| d * s2));
+        }
         rows.targets.push(scan.targets[i]);
         rows.labels.push(scan.labels[i]);
     }
     rows
 }
 
+/// Whether `scan` carries every feature the network reads; the error names the first it lacks.
+pub fn check_features(cfg: &ModelConfig, scan: &ScanData) -> std::result::Result<(), String> {
+    match scan.features.missing(&cfg.features) {
+        None => Ok(()),
+        Some(f) => Err(format!(
+            "it has no {} for the input feature `{}` the model reads (model.features = [{}])",
+            f.carried_as(),
+            f.name(),
+            cfg.features.iter().map(|f| format!("\"{}\"", f.name())).collect::<Vec<_>>().join(", ")
+        )),
+    }
+}
+
 /// Stacks samples of equal size into one network input.
 pub fn to_input(samples: &[SampleRows], pim_dim: usize, k: usize, device: &Device) -> Result<NetInput> {
     let batch = samples.len();
     let rows: usize = samples.iter().map(|s| s.targets.len()).sum();
+    // x, y, z, intensity and the configured features.
+    let width = samples.first().map_or(ModelConfig::INPUT_CHANNELS, |s| s.points.len() / s.targets.len().max(1));
     let cat =
         |f: &dyn Fn(&SampleRows) -> &Vec<f32>| samples.iter().flat_map(|s| f(s).iter().copied()).collect::<Vec<f32>>();
     Ok(NetInput {
         batch,
-        points: Tensor::from_vec(cat(&|s| &s.points), (rows, 4), device)?,
+        points: Tensor::from_vec(cat(&|s| &s.points), (rows, width), device)?,
         pim: (pim_dim > 0).then(|| Tensor::from_vec(cat(&|s| &s.pim), (rows, pim_dim), device)).transpose()?,
         dist2: (k > 0).then(|| Tensor::from_vec(cat(&|s| &s.dist2), (rows, k), device)).transpose()?,
     })
@@ -125,7 +149,7 @@ mod tests {
             xyz: vec![[1.0, 0.0, 0.0], [0.0, 2.0, 1.0]],
             intensity: vec![0.1, 0.2],
             pim: vec![0.5; 4],
-            dist2: vec![0.0; 2],
+            dist2: vec![0.04, 0.09],
             j: 2,
             k: 1,
             labels: vec![0, 1],
@@ -140,7 +164,45 @@ mod tests {
         let d = ((p[0] - p[4]).powi(2) + (p[1] - p[5]).powi(2) + (p[2] - p[6]).powi(2)).sqrt();
         let want = (1.0f32 + 4.0 + 1.0).sqrt();
         assert!((d / want - 1.0).abs() <= 0.051, "distance {d} vs {want}");
+        // The dense neighbours moved with the points: d^2 and -ln exp(-gamma d^2) scale by s^2.
+        let s2 = (d / want).powi(2);
+        assert!((s2 - 1.0).abs() > 1e-4, "the draw did not scale");
+        assert!((rows.dist2[0] / 0.04 - s2).abs() < 1e-4 && (rows.dist2[1] / 0.09 - s2).abs() < 1e-4);
+        assert!(rows.pim.iter().all(|f| (f.ln() / 0.5f32.ln() - s2).abs() < 1e-4), "{:?}", rows.pim);
         assert_eq!(rows.targets, vec![0, IGNORE]);
         assert_eq!(p[3], 0.1);
+    }
+
+    #[test]
+    fn features_follow_intensity_in_the_configured_order_and_a_missing_one_is_named() {
+        use gidseg_geom::features::{Feature, VoxelFeatures};
+        let scan = ScanData {
+            xyz: vec![[0.0; 3], [1.0, 0.0, 0.0]],
+            intensity: vec![0.1, 0.2],
+            pim: vec![0.5; 2],
+            dist2: vec![0.0; 2],
+            j: 1,
+            k: 1,
+            labels: vec![0, 1],
+            targets: vec![0, 1],
+            features: VoxelFeatures {
+                nir: Some(vec![0.25, 0.75]),
+                rgb: Some(vec![0.0, 0.5, 1.0, 1.0, 0.5, 0.0]),
+                returns: None,
+            },
+            ..Default::default()
+        };
+        let cfg = ModelConfig { xyz_scale: 1.0, features: vec![Feature::Nir, Feature::Rgb], ..Default::default() };
+        assert_eq!(cfg.input_channels(), 8);
+        let rows = gather_sample(&scan, &[1, 0], &cfg, None);
+        assert_eq!(rows.points, vec![1.0, 0.0, 0.0, 0.2, 0.75, 1.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.1, 0.25, 0.0, 0.5, 1.0]);
+        let input = to_input(&[rows], 1, 1, &Device::Cpu).unwrap();
+        assert_eq!(input.points.dims(), &[2, 8]);
+        assert!(check_features(&cfg, &scan).is_ok());
+        let wants_returns = ModelConfig { features: vec![Feature::Returns], ..Default::default() };
+        let e = check_features(&wants_returns, &scan).unwrap_err();
+        assert!(e.contains("return numbers") && e.contains("`returns`"), "{e}");
+        let twice = ModelConfig { features: vec![Feature::Rgb, Feature::Rgb], ..Default::default() };
+        assert!(twice.validate().unwrap_err().contains("rgb twice"));
     }
 }

@@ -5,10 +5,10 @@
 //! the Recons MLPs; the Seg MLPs predict the class, the Point Identity Generator predicts F_PID back,
 //! and the discriminator D judges `delta = F_PID - F_PID_hat` against small uniform noise.
 
-use crate::config::{GammaMode, ModelConfig, NormKind};
+use crate::config::{CcdLoss, GammaMode, InitKind, ModelConfig, NormKind};
 use crate::edgeconv::EdgeConv;
 use crate::graph::Graph;
-use crate::params::{Linear, Params};
+use crate::params::{Linear, Params, kaiming_bound};
 use candle_core::{Device, Result, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -130,6 +130,9 @@ pub struct GidSegNet {
     /// log of the J RBF widths when they are learned.
     log_gamma: Option<Tensor>,
     recons: Vec<Linear>,
+    /// The global context: a layer on the GSM features (max-pooled over the sample) and its
+    /// weights in the first Recons MLP.
+    context: Option<(Linear, Linear)>,
     seg: Vec<Linear>,
     generator: Option<Linear>,
     disc: Vec<Linear>,
@@ -164,7 +167,7 @@ impl GidSegNet {
         let gsm = EdgeStack::new(
             params,
             "gsm",
-            ModelConfig::INPUT_CHANNELS,
+            config.input_channels(),
             &config.edge_channels,
             config.knn_m,
             layer_norm,
@@ -180,11 +183,28 @@ impl GidSegNet {
         } else {
             None
         };
+        // A hidden layer (followed by LeakyReLU) under the configured initialisation.
+        let hidden = |params: &mut Params, name: &str, inp: usize, out: usize| match config.init {
+            InitKind::Torch => params.linear(name, inp, out, true),
+            InitKind::Kaiming => params.linear_kaiming(name, inp, out, slope),
+        };
         let mut width = config.gsm_dim() + config.pim_dim();
+        let context = match config.global_context {
+            0 => None,
+            c => {
+                let embed = hidden(params, "context.embed", config.gsm_dim(), c)?;
+                let bound = match config.init {
+                    InitKind::Torch => 1.0 / ((width + c) as f64).sqrt(),
+                    InitKind::Kaiming => kaiming_bound(width + c, slope),
+                };
+                let w = params.uniform("context.recons.weight", &[config.recons[0], c], bound)?;
+                Some((embed, Linear { w, b: None }))
+            }
+        };
         let mut recons = Vec::new();
         let mut recons_norm = Vec::new();
         for (l, &w) in config.recons.iter().enumerate() {
-            recons.push(params.linear(&format!("recons.{l}"), width, w, true)?);
+            recons.push(hidden(params, &format!("recons.{l}"), width, w)?);
             recons_norm.push(if layer_norm {
                 Some(LayerNorm::new(params, &format!("recons.norm{l}"), w)?)
             } else {
@@ -194,23 +214,39 @@ impl GidSegNet {
         }
         let recons_out = width;
         let mut seg = Vec::new();
-        for (l, &w) in config.seg.iter().chain(std::iter::once(&classes)).enumerate() {
-            seg.push(params.linear(&format!("seg.{l}"), width, w, true)?);
+        for (l, &w) in config.seg.iter().enumerate() {
+            seg.push(hidden(params, &format!("seg.{l}"), width, w)?);
             width = w;
         }
+        seg.push(params.linear(&format!("seg.{}", config.seg.len()), width, classes, true)?);
         let mut disc = Vec::new();
         let generator = if config.discriminator {
             let g = params.linear("generator", recons_out, config.pim_dim(), true)?;
-            let mut w_in = config.pim_dim();
-            for (l, &w) in config.discriminator_hidden.iter().chain(std::iter::once(&1)).enumerate() {
-                disc.push(params.linear(&format!("{DISCRIMINATOR_PREFIX}{l}"), w_in, w, true)?);
-                w_in = w;
+            if config.ccd_loss == CcdLoss::Gan {
+                let mut w_in = config.pim_dim();
+                for (l, &w) in config.discriminator_hidden.iter().enumerate() {
+                    disc.push(hidden(params, &format!("{DISCRIMINATOR_PREFIX}{l}"), w_in, w)?);
+                    w_in = w;
+                }
+                let l = config.discriminator_hidden.len();
+                disc.push(params.linear(&format!("{DISCRIMINATOR_PREFIX}{l}"), w_in, 1, true)?);
             }
             Some(g)
         } else {
             None
         };
-        Ok(GidSegNet { config: config.clone(), classes, gsm, recons_norm, log_gamma, recons, seg, generator, disc })
+        Ok(GidSegNet {
+            config: config.clone(),
+            classes,
+            gsm,
+            recons_norm,
+            log_gamma,
+            recons,
+            context,
+            seg,
+            generator,
+            disc,
+        })
     }
 
     /// The point-identity descriptor F_PID of the batch.
@@ -237,13 +273,27 @@ impl GidSegNet {
         let slope = self.config.leaky_slope;
         let gsm = self.gsm.forward(&input.points, input.batch)?;
         let f_pid = self.point_identity(input)?;
+        // Each sample's global context, `[batch, c]`, from the GSM features alone.
+        let context = match &self.context {
+            Some((embed, w)) => {
+                let g = global_max(&leaky(&embed.forward(&Tensor::cat(&gsm, 1)?)?, slope)?, input.batch)?;
+                Some(w.forward(&g)?.unsqueeze(1)?)
+            }
+            None => None,
+        };
         let mut parts = gsm;
         if let Some(f) = &f_pid {
             parts.push(f.clone());
         }
         let mut h = Tensor::cat(&parts, 1)?;
-        for (layer, n) in self.recons.iter().zip(&self.recons_norm) {
-            h = leaky(&norm(n, layer.forward(&h)?)?, slope)?;
+        for (l, (layer, n)) in self.recons.iter().zip(&self.recons_norm).enumerate() {
+            let mut y = layer.forward(&h)?;
+            if let (0, Some(c)) = (l, &context) {
+                // W [F_HGD, g] = W_l F_HGD + W_g g, the second term once a sample.
+                let (rows, w) = y.dims2()?;
+                y = y.reshape((input.batch, rows / input.batch, w))?.broadcast_add(c)?.reshape((rows, w))?;
+            }
+            h = leaky(&norm(n, y)?, slope)?;
         }
         let recons = h;
         let mut s = recons.clone();
@@ -312,4 +362,50 @@ pub fn random_input(batch: usize, n: usize, pim_dim: usize, k: usize, seed: u64,
         pim: (pim_dim > 0).then(|| Tensor::from_vec(pim, (rows, pim_dim), device)).transpose()?,
         dist2: Some(Tensor::from_vec(d2, (rows, k), device)?),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::InitKind;
+    use candle_core::DType;
+
+    fn rows(t: &Tensor, from: usize, n: usize) -> Vec<Vec<f32>> {
+        t.narrow(0, from, n).unwrap().to_vec2().unwrap()
+    }
+
+    #[test]
+    fn the_global_context_is_each_samples_own() {
+        let cfg = ModelConfig {
+            edge_channels: vec![8, 8],
+            recons: vec![16, 8],
+            seg: vec![8],
+            global_context: 12,
+            init: InitKind::Kaiming,
+            ..Default::default()
+        };
+        let mut params = Params::new(3, &Device::Cpu, DType::F32);
+        let net = GidSegNet::new(&cfg, 3, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
+        assert!(params.tensors().contains_key("context.embed.weight"));
+        let n = 48;
+        let both = random_input(2, n, 64, 16, 5, &Device::Cpu).unwrap();
+        let first = NetInput {
+            batch: 1,
+            points: both.points.narrow(0, 0, n).unwrap(),
+            pim: both.pim.as_ref().map(|p| p.narrow(0, 0, n).unwrap()),
+            dist2: None,
+        };
+        let out_both = net.forward(&both, None).unwrap().logits;
+        let out_first = net.forward(&first, None).unwrap().logits;
+        let (a, b) = (rows(&out_both, 0, n), rows(&out_first, 0, n));
+        for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
+            assert!((x - y).abs() < 1e-5, "sample 0 depends on sample 1: {x} vs {y}");
+        }
+        // The context reaches the class scores: a network without it scores the same input otherwise.
+        let plain = ModelConfig { global_context: 0, ..cfg };
+        let mut params = Params::new(3, &Device::Cpu, DType::F32);
+        let net = GidSegNet::new(&plain, 3, &[400.0, 100.0, 25.0, 6.25], &mut params).unwrap();
+        let c = rows(&net.forward(&first, None).unwrap().logits, 0, n);
+        assert!(b.iter().flatten().zip(c.iter().flatten()).any(|(x, y)| (x - y).abs() > 1e-4));
+    }
 }

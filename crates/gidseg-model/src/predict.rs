@@ -186,6 +186,10 @@ impl Predictor {
         let cfg = &self.config.preprocess;
         let t0 = Instant::now();
         let prepared = prepare_unit(unit, dataset, cfg, &self.schema, false, Tiling::Windows)?;
+        for part in &prepared.parts {
+            crate::dataset::check_features(&self.config.model, &part.scan)
+                .map_err(|e| ModelError::Config(format!("{}: {e}", unit.id)))?;
+        }
         let mut times = StepTimes { preprocess_ms: ms(t0), ..Default::default() };
         let mut classes = vec![IGNORE; prepared.cloud.len()];
         let (mut voxels, mut predicted_voxels, mut beyond_radius) = (0, 0, 0);

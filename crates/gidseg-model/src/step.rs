@@ -7,7 +7,7 @@ use crate::network::{DISCRIMINATOR_PREFIX, NetInput, identity_noise};
 use crate::optim::{Adam, AdamConfig};
 use crate::params::Params;
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Result};
+use candle_core::{DType, Device, Result};
 use gidseg_io::schema::IGNORE;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -16,9 +16,16 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
 pub struct StepLosses {
     pub seg: f64,
+    /// The point-identity term: L_adv with the discriminator, mean(delta^2) with the L2 control.
     pub adv: f64,
     pub dis: f64,
     pub total: f64,
+    /// D's accuracy on the step's noise and residuals (0.5: it cannot tell them apart; 1: it
+    /// always can), and the mean |delta| of the residual F_PID - F_PID_hat.
+    #[serde(default)]
+    pub d_acc: f64,
+    #[serde(default)]
+    pub delta_abs: f64,
 }
 
 /// A network with its parameters and its two optimisers (the discriminator trains on its own).
@@ -110,18 +117,23 @@ impl Trainer {
             part_step(net, input, targets, class_weights, seg_share, point_share, lambda, with_disc, rng)
         };
         let results = side_by_side(pools, parts.iter().zip(rngs.iter_mut()).collect(), |(p, rng)| run(p, rng));
-        let mut losses = StepLosses { seg: 0.0, adv: f64::NAN, dis: f64::NAN, total: 0.0 };
+        let mut losses =
+            StepLosses { seg: 0.0, adv: f64::NAN, dis: f64::NAN, total: 0.0, d_acc: f64::NAN, delta_abs: f64::NAN };
+        // Sums of per-part values weighted by the part's share of the points.
+        let add = |acc: &mut f64, v: Option<f64>| {
+            if let Some(v) = v {
+                *acc = if acc.is_nan() { v } else { *acc + v };
+            }
+        };
         let (mut net_grads, mut disc_grads) = (None::<GradStore>, None::<GradStore>);
         for r in results {
             let r = r?;
             losses.seg += r.seg;
             losses.total += r.total;
-            if let Some(a) = r.adv {
-                losses.adv = if losses.adv.is_nan() { a } else { losses.adv + a };
-            }
-            if let Some(d) = r.dis {
-                losses.dis = if losses.dis.is_nan() { d } else { losses.dis + d };
-            }
+            add(&mut losses.adv, r.adv);
+            add(&mut losses.dis, r.dis);
+            add(&mut losses.d_acc, r.d_acc);
+            add(&mut losses.delta_abs, r.delta_abs);
             merge(&mut net_grads, r.net_grads)?;
             if let Some(g) = r.disc_grads {
                 merge(&mut disc_grads, g)?;
@@ -172,6 +184,8 @@ struct PartResult {
     seg: f64,
     adv: Option<f64>,
     dis: Option<f64>,
+    d_acc: Option<f64>,
+    delta_abs: Option<f64>,
     total: f64,
     net_grads: GradStore,
     disc_grads: Option<GradStore>,
@@ -216,23 +230,43 @@ fn part_step(
     if let Some(reg) = &out.regularizer {
         total = (total + (reg * point_share)?)?;
     }
-    let mut adv_value = None;
+    let (mut adv_value, mut delta_abs) = (None, None);
     if let Some(delta) = &delta {
-        let adv = (adversarial_loss(&net.discriminate(delta)?)? * point_share)?;
-        adv_value = Some(scalar(&adv)?);
-        total = (total + (adv * lambda_adv)?)?;
+        delta_abs = Some(scalar(&delta.abs()?.mean_all()?)? * point_share);
+        let term = if net.has_discriminator() {
+            adversarial_loss(&net.discriminate(delta)?)?
+        } else {
+            delta.sqr()?.mean_all()?
+        };
+        let term = (term * point_share)?;
+        adv_value = Some(scalar(&term)?);
+        total = (total + (term * lambda_adv)?)?;
     }
     let total_value = scalar(&total)?;
     let net_grads = total.backward()?;
-    let (mut dis_value, mut disc_grads) = (None, None);
+    let (mut dis_value, mut disc_grads, mut d_acc) = (None, None, None);
     if let (Some(delta), true) = (delta, with_disc) {
         let fake = delta.detach();
         let real = identity_noise(&fake, net.config.noise_sigma, rng)?;
-        let dis = (discriminator_loss(&net.discriminate(&real)?, &net.discriminate(&fake)?)? * point_share)?;
+        let (real_logits, fake_logits) = (net.discriminate(&real)?, net.discriminate(&fake)?);
+        // Right calls: noise scored real (logit > 0), residuals scored fake (logit < 0).
+        let right = (real_logits.gt(0.0)?.to_dtype(DType::F32)?.mean_all()?
+            + fake_logits.le(0.0)?.to_dtype(DType::F32)?.mean_all()?)?;
+        d_acc = Some(0.5 * scalar(&right)? * point_share);
+        let dis = (discriminator_loss(&real_logits, &fake_logits)? * point_share)?;
         dis_value = Some(scalar(&dis)?);
         disc_grads = Some(dis.backward()?);
     }
-    Ok(PartResult { seg: seg_value, adv: adv_value, dis: dis_value, total: total_value, net_grads, disc_grads })
+    Ok(PartResult {
+        seg: seg_value,
+        adv: adv_value,
+        dis: dis_value,
+        d_acc,
+        delta_abs,
+        total: total_value,
+        net_grads,
+        disc_grads,
+    })
 }
 
 #[cfg(test)]
@@ -273,6 +307,60 @@ mod tests {
         let out2 = t2.net.forward(&input, None).unwrap();
         assert!(out2.f_pid_hat.is_none() && !t2.net.has_discriminator());
         assert!(!t2.params.tensors().keys().any(|k| k.starts_with("disc.") || k.starts_with("generator")));
+    }
+
+    #[test]
+    fn the_l2_control_has_a_generator_and_no_discriminator() {
+        use crate::config::CcdLoss;
+        let cfg = ModelConfig {
+            edge_channels: vec![8, 8],
+            recons: vec![16, 8],
+            seg: vec![8],
+            ccd_loss: CcdLoss::L2,
+            ..Default::default()
+        };
+        let mut t = trainer(&cfg, 1);
+        assert!(!t.net.has_discriminator() && t.opt_disc.is_none());
+        let names: Vec<String> = t.params.tensors().into_keys().collect();
+        assert!(names.iter().any(|k| k.starts_with("generator")) && !names.iter().any(|k| k.starts_with("disc.")));
+        let input = random_input(1, 64, 64, 16, 2, &Device::Cpu).unwrap();
+        let out = t.net.forward(&input, None).unwrap();
+        let delta = (out.f_pid.unwrap() - out.f_pid_hat.unwrap()).unwrap();
+        let want = scalar(&delta.sqr().unwrap().mean_all().unwrap()).unwrap();
+        let want_abs = scalar(&delta.abs().unwrap().mean_all().unwrap()).unwrap();
+        let targets: Vec<u16> = (0..64).map(|i| (i % 3) as u16).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        // Dropout off: the step's forward equals the one above.
+        t.net.config.dropout = 0.0;
+        let l = t.step(&input, &targets, None, 1e-3, &mut rng).unwrap().unwrap();
+        assert!((l.adv - want).abs() < 1e-6 * want.max(1.0), "L2 term {} vs mean(delta^2) {want}", l.adv);
+        assert!((l.delta_abs - want_abs).abs() < 1e-6, "{} vs {want_abs}", l.delta_abs);
+        assert!(l.dis.is_nan() && l.d_acc.is_nan());
+    }
+
+    #[test]
+    fn the_discriminator_reports_its_accuracy() {
+        let cfg = ModelConfig { edge_channels: vec![8, 8], recons: vec![16, 8], seg: vec![8], ..Default::default() };
+        let mut t = trainer(&cfg, 1);
+        let input = random_input(1, 64, 64, 16, 2, &Device::Cpu).unwrap();
+        let targets: Vec<u16> = (0..64).map(|i| (i % 3) as u16).collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let accs: Vec<f64> =
+            (0..20).map(|_| t.step(&input, &targets, None, 1e-2, &mut rng).unwrap().unwrap().d_acc).collect();
+        assert!(accs.iter().all(|a| (0.0..=1.0).contains(a)), "{accs:?}");
+        // A D that calls everything real is right on every noise row and wrong on every residual.
+        let mut tensors = t.params.tensors();
+        let last = format!("disc.{}.bias", cfg.discriminator_hidden.len());
+        for (name, v) in tensors.iter_mut() {
+            *v = match name.starts_with("disc.") {
+                true => Tensor::full(if *name == last { 10f32 } else { 0.0 }, v.dims(), &Device::Cpu).unwrap(),
+                false => v.copy().unwrap(),
+            };
+        }
+        t.params.assign(&tensors).unwrap();
+        let l = t.step(&input, &targets, None, 0.0, &mut rng).unwrap().unwrap();
+        assert_eq!(l.d_acc, 0.5, "{l:?}");
+        assert!(l.delta_abs > 1e-3);
     }
 
     #[test]

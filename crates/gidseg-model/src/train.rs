@@ -362,7 +362,8 @@ pub fn train(
                 append_log(
                     &log_path,
                     &serde_json::json!({"kind": "step", "epoch": epoch, "step": step, "lr": lr, "seg": l.seg,
-                        "adv": finite(l.adv), "dis": finite(l.dis), "total": l.total, "ms": t0.elapsed().as_secs_f64() * 1e3}),
+                        "adv": finite(l.adv), "dis": finite(l.dis), "d_acc": finite(l.d_acc), "delta_abs": finite(l.delta_abs),
+                        "total": l.total, "ms": t0.elapsed().as_secs_f64() * 1e3}),
                 )?;
                 progress(Progress::Step { step, losses: &l, epoch });
             }

@@ -19,7 +19,7 @@ impl Dgcnn {
     pub fn new(config: &ModelConfig, classes: usize, params: &mut Params) -> Result<Self> {
         let d = &config.dgcnn;
         let slope = config.leaky_slope;
-        let input = ModelConfig::INPUT_CHANNELS;
+        let input = config.input_channels();
         let edge = EdgeStack::new(params, "dgcnn", input, &d.edge_channels, config.knn_m, false, slope)?;
         let local: usize = d.edge_channels.iter().sum();
         let embed = params.linear("dgcnn.embed", local, d.embedding, true)?;

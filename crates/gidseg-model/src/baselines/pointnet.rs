@@ -56,7 +56,7 @@ impl PointNet {
     pub fn new(config: &ModelConfig, classes: usize, params: &mut Params) -> Result<Self> {
         let p = &config.pointnet;
         let input_tnet = if p.input_transform { Some(TNet::new(params, "pointnet.tnet_input", 3, p)?) } else { None };
-        let (local, c_local) = mlp(params, "pointnet.local", ModelConfig::INPUT_CHANNELS, &p.local)?;
+        let (local, c_local) = mlp(params, "pointnet.local", config.input_channels(), &p.local)?;
         let feature_tnet =
             if p.feature_transform { Some(TNet::new(params, "pointnet.tnet_feature", c_local, p)?) } else { None };
         let (global, c_global) = mlp(params, "pointnet.global", c_local, &p.global)?;
@@ -78,7 +78,8 @@ impl PointNet {
         if let Some(t) = &self.input_tnet {
             let xyz = input.points.narrow(1, 0, 3)?;
             let aligned = transform(&xyz, &t.forward(&xyz, batch, slope)?, batch)?;
-            x = Tensor::cat(&[aligned, input.points.narrow(1, 3, 1)?], 1)?;
+            let rest = input.points.dim(1)? - 3;
+            x = Tensor::cat(&[aligned, input.points.narrow(1, 3, rest)?], 1)?;
         }
         let mut local = mlp_forward(&self.local, &x, slope)?;
         let mut regularizer = None;

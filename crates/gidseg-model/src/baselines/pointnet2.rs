@@ -43,8 +43,9 @@ fn geom(e: gidseg_geom::Error) -> candle_core::Error {
 impl PointNet2 {
     pub fn new(config: &ModelConfig, classes: usize, params: &mut Params) -> Result<Self> {
         let p = &config.pointnet2;
-        // Level 0 carries the intensity as its feature; each level's MLP also reads relative xyz.
-        let mut widths = vec![1usize];
+        // Level 0 carries the intensity (and the optional features) as its feature; each level's
+        // MLP also reads relative xyz.
+        let mut widths = vec![config.input_channels() - 3];
         let mut sa = Vec::new();
         for (l, m) in p.mlps.iter().enumerate() {
             let (layers, c) = mlp(params, &format!("pointnet2.sa{l}"), widths[l] + 3, m)?;
@@ -71,7 +72,7 @@ impl PointNet2 {
         let mut levels = vec![Level {
             xyz: (0..batch).map(|b| pts[b * n..(b + 1) * n].iter().map(|p| [p[0], p[1], p[2]]).collect()).collect(),
         }];
-        let mut feats = vec![input.points.narrow(1, 3, 1)?];
+        let mut feats = vec![input.points.narrow(1, 3, input.points.dim(1)? - 3)?];
         for (l, layers) in self.sa.iter().enumerate() {
             let radius = (self.cfg.radius[l] / self.xyz_scale) as f32;
             let prev = &levels[l];

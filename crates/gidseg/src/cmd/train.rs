@@ -50,7 +50,14 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     for (name, record) in &manifest.entries {
         for file in &record.files {
             let path = cache.join(file);
-            entries.push(Entry::read(&path).with_context(|| format!("cache entry {name}"))?);
+            let entry = Entry::read(&path).with_context(|| format!("cache entry {name}"))?;
+            if let Err(e) = gidseg_model::dataset::check_features(&cfg.model, &entry.scan) {
+                bail!(
+                    "{}: cache entry {name}: {e}; train on data that carries it, or leave it out of model.features",
+                    cache.display()
+                );
+            }
+            entries.push(entry);
         }
     }
     if entries.is_empty() {
@@ -76,6 +83,19 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     }
     if train_set.is_empty() {
         bail!("{}: every entry is in the validation split; nothing to train on", cache.display());
+    }
+    for f in &cfg.model.features {
+        // A feature with one value everywhere teaches nothing: the files have the field, unfilled.
+        let mut values = train_set.iter().flat_map(|e| e.scan.features.get(*f).unwrap_or_default().iter());
+        if let Some(first) = values.next()
+            && values.all(|v| v == first)
+        {
+            eprintln!(
+                "warning: input feature `{}` is {first} in every training voxel: the files carry the field but not \
+                 its values",
+                f.name()
+            );
+        }
     }
     Ok((train_set, val_set, schema))
 }
