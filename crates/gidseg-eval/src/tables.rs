@@ -18,6 +18,56 @@ pub struct CellResult {
     /// Seconds the cell took (training, prediction and evaluation).
     #[serde(default)]
     pub seconds: f64,
+    /// The best validation mIoU of the training (voxels of the validation entries), on which
+    /// choices between rows are made; None where no validation ran.
+    #[serde(default)]
+    pub val_miou: Option<f64>,
+    /// The fold (which files were the test) of a cross-validated cell; None otherwise.
+    #[serde(default)]
+    pub fold: Option<usize>,
+}
+
+/// One result a (row, column, seed): the mean over its folds of every metric (a class's IoU over
+/// the folds where it occurs), so that tables give the mean over folds and the spread over seeds.
+/// Cells without a fold pass through unchanged.
+pub fn mean_over_folds(cells: &[CellResult]) -> Vec<CellResult> {
+    let mut out: Vec<CellResult> = Vec::new();
+    let mut groups: Vec<Vec<&CellResult>> = Vec::new();
+    for c in cells {
+        if c.fold.is_none() {
+            out.push(c.clone());
+            continue;
+        }
+        match groups.iter_mut().find(|g| g[0].row == c.row && g[0].column == c.column && g[0].seed == c.seed) {
+            Some(g) => g.push(c),
+            None => groups.push(vec![c]),
+        }
+    }
+    let mean = |v: Vec<f64>| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    for g in groups {
+        let first = g[0];
+        let per_class = first
+            .per_class
+            .iter()
+            .map(|(name, _)| {
+                let ious = g.iter().filter_map(|c| c.per_class.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v));
+                (name.clone(), mean(ious.collect()))
+            })
+            .collect();
+        out.push(CellResult {
+            row: first.row.clone(),
+            column: first.column.clone(),
+            seed: first.seed,
+            oa: mean(g.iter().map(|c| c.oa).collect()).unwrap_or(f64::NAN),
+            macc: mean(g.iter().map(|c| c.macc).collect()).unwrap_or(f64::NAN),
+            miou: mean(g.iter().map(|c| c.miou).collect()).unwrap_or(f64::NAN),
+            per_class,
+            seconds: g.iter().map(|c| c.seconds).sum(),
+            val_miou: mean(g.iter().filter_map(|c| c.val_miou).collect()),
+            fold: None,
+        });
+    }
+    out
 }
 
 /// Mean and sample standard deviation (n - 1; 0 for a single value) of `values`.
@@ -100,13 +150,16 @@ pub fn class_table(cells: &[CellResult], rows: &[String], column: &str, classes:
     out
 }
 
-/// Table IV: one row a network configuration: mIoU, OA, mAcc (the paper's column order).
+/// Table IV: one row a network configuration: the validation mIoU (on which a choice is made),
+/// then the test's mIoU, OA, mAcc (the paper's column order).
 pub fn ablation_table(cells: &[CellResult], rows: &[String], column: &str) -> String {
-    let names: Vec<String> = ["Network configuration", "mIoU", "OA", "mAcc"].iter().map(|s| s.to_string()).collect();
+    let names: Vec<String> =
+        ["Network configuration", "val mIoU", "mIoU", "OA", "mAcc"].iter().map(|s| s.to_string()).collect();
     let mut out = header(&names, true);
     for r in rows {
         out += &line(&[
             r.clone(),
+            pct(stat(cells, r, column, |x| x.val_miou)),
             pct(stat(cells, r, column, |x| Some(x.miou))),
             pct(stat(cells, r, column, |x| Some(x.oa))),
             pct(stat(cells, r, column, |x| Some(x.macc))),
@@ -121,6 +174,7 @@ pub struct Summary {
     pub row: String,
     pub column: String,
     pub seeds: usize,
+    pub val_miou: Option<MeanStd>,
     pub miou: Option<MeanStd>,
     pub oa: Option<MeanStd>,
     pub macc: Option<MeanStd>,
@@ -134,6 +188,7 @@ pub fn summarise(cells: &[CellResult], rows: &[String], columns: &[String]) -> V
                 row: r.clone(),
                 column: c.clone(),
                 seeds: of(cells, r, c).count(),
+                val_miou: stat(cells, r, c, |x| x.val_miou),
                 miou: stat(cells, r, c, |x| Some(x.miou)),
                 oa: stat(cells, r, c, |x| Some(x.oa)),
                 macc: stat(cells, r, c, |x| Some(x.macc)),
@@ -157,6 +212,8 @@ mod tests {
             miou,
             per_class: vec![("ground".into(), ground), ("human".into(), None)],
             seconds: 1.0,
+            val_miou: Some(miou + 0.05),
+            fold: None,
         }
     }
 
@@ -201,9 +258,39 @@ mod tests {
         let t = ablation_table(&fixed(), &["DGCNN".to_string()], "1 %");
         assert_eq!(
             t,
-            "| Network configuration | mIoU | OA | mAcc |\n| --- | ---: | ---: | ---: |\n| DGCNN | 30.0 | 50.0 | 40.0 |\n"
+            "| Network configuration | val mIoU | mIoU | OA | mAcc |\n| --- | ---: | ---: | ---: | ---: |\n\
+             | DGCNN | 35.0 | 30.0 | 50.0 | 40.0 |\n"
         );
         let s = summarise(&fixed(), &rows, &["1 %".to_string(), "10 %".to_string()]);
         assert_eq!((s[0].seeds, s[1].seeds), (2, 1));
+    }
+
+    #[test]
+    fn folds_are_averaged_within_a_seed() {
+        let fold = |seed: u64, f: usize, miou: f64, ground: Option<f64>| CellResult {
+            fold: Some(f),
+            val_miou: if f == 0 { None } else { Some(miou) },
+            ..cell("GIDSeg", "5 %", seed, miou, ground)
+        };
+        let cells = vec![
+            fold(0, 0, 0.40, Some(0.9)),
+            fold(0, 1, 0.60, None),
+            fold(1, 0, 0.50, Some(0.7)),
+            fold(1, 1, 0.70, Some(0.9)),
+            cell("DGCNN", "5 %", 0, 0.30, None),
+        ];
+        let m = mean_over_folds(&cells);
+        assert_eq!(m.len(), 3);
+        assert_eq!(m[0].row, "DGCNN");
+        let (s0, s1) = (&m[1], &m[2]);
+        assert_eq!((s0.seed, s1.seed, s0.fold), (0, 1, None));
+        assert!((s0.miou - 0.5).abs() < 1e-12 && (s1.miou - 0.6).abs() < 1e-12);
+        // A class absent from a fold is averaged over the folds where it occurs.
+        assert_eq!(s0.per_class[0].1, Some(0.9));
+        assert!((s1.per_class[0].1.unwrap() - 0.8).abs() < 1e-12);
+        assert_eq!(s0.val_miou, Some(0.6));
+        assert_eq!(s0.seconds, 2.0);
+        let t = ratio_table(&m, &["GIDSeg".to_string()], &["5 %".to_string()]);
+        assert!(t.contains("| GIDSeg | 55.0 ± 7.1 |"), "{t}");
     }
 }

@@ -98,6 +98,79 @@ impl RunConfig {
     }
 }
 
+/// One row of `gidseg experiment variants`: a name and the dotted config keys it sets.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Variant {
+    name: String,
+    #[serde(default)]
+    set: toml::Table,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct VariantsFile {
+    variant: Vec<Variant>,
+}
+
+/// Sets the dotted `key` ("model.init") of `table` to `value`, making the tables on the way.
+fn set_dotted(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), String> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().filter(|l| !l.is_empty()).ok_or_else(|| format!("`{key}` is not a config key"))?;
+    let mut t = table;
+    for p in parts {
+        let entry = t.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        t = entry.as_table_mut().ok_or_else(|| format!("`{key}`: `{p}` is a value, not a section"))?;
+    }
+    t.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// A folder name for a variant: its name in lower case, runs of other characters as one `-`.
+fn slug(name: &str) -> String {
+    let mut out = String::new();
+    for c in name.chars() {
+        if c.is_ascii_alphanumeric() {
+            out.push(c.to_ascii_lowercase());
+        } else if !out.ends_with('-') {
+            out.push('-');
+        }
+    }
+    out.trim_matches('-').to_string()
+}
+
+/// The variants of a variants file (`variants_text`, read from `variants_path`): `[[variant]]`
+/// tables, each a `name` and a `set` table of dotted keys, applied to the base config
+/// (`base_text`, read from `base_path`) and checked. Returns (row name, folder name, config).
+pub fn variant_configs(
+    base_path: &Path,
+    base_text: &str,
+    variants_path: &Path,
+    variants_text: &str,
+) -> Result<Vec<(String, String, RunConfig)>, String> {
+    let at = variants_path.display();
+    let file: VariantsFile = toml::from_str(variants_text).map_err(|e| format!("{at}: {e}"))?;
+    let base: toml::Table = toml::from_str(base_text).map_err(|e| format!("{}: {e}", base_path.display()))?;
+    let mut out: Vec<(String, String, RunConfig)> = Vec::new();
+    for v in file.variant {
+        let folder = slug(&v.name);
+        if folder.is_empty() || out.iter().any(|(n, f, _)| *n == v.name || *f == folder) {
+            return Err(format!("{at}: variant `{}`: every variant needs its own name", v.name));
+        }
+        let mut table = base.clone();
+        for (key, value) in v.set {
+            set_dotted(&mut table, &key, value).map_err(|e| format!("{at}: variant `{}`: {e}", v.name))?;
+        }
+        let text = toml::to_string(&table).map_err(|e| e.to_string())?;
+        let config = RunConfig::parse(base_path, &text).map_err(|e| format!("{at}: variant `{}`: {e}", v.name))?;
+        out.push((v.name, folder, config));
+    }
+    if out.is_empty() {
+        return Err(format!("{at}: no [[variant]] tables"));
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

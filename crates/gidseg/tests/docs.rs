@@ -243,14 +243,28 @@ fn every_config_the_docs_name_exists_and_loads() {
     for name in &named {
         let path = root.join(name);
         assert!(path.is_file(), "the docs name {name}, which does not exist");
-        gidseg_model::run::RunConfig::load(&path).unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        if !name.starts_with("configs/variants/") {
+            gidseg_model::run::RunConfig::load(&path).unwrap_or_else(|e| panic!("{name} does not load: {e}"));
+        }
     }
-    // And every shipped config loads, named in the docs or not.
-    for e in std::fs::read_dir(root.join("configs")).unwrap() {
-        let path = e.unwrap().path();
-        if path.extension().is_some_and(|x| x == "toml") {
-            gidseg_model::run::RunConfig::load(&path)
-                .unwrap_or_else(|e| panic!("{} does not load: {e}", path.display()));
+    // And every shipped config loads, named in the docs or not; every variants file's rows apply
+    // to every run config.
+    let configs: Vec<_> = std::fs::read_dir(root.join("configs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    for path in &configs {
+        gidseg_model::run::RunConfig::load(path).unwrap_or_else(|e| panic!("{} does not load: {e}", path.display()));
+    }
+    let variants: Vec<_> =
+        std::fs::read_dir(root.join("configs/variants")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(!variants.is_empty());
+    for v in &variants {
+        let text = std::fs::read_to_string(v).unwrap();
+        for base in &configs {
+            let base_text = std::fs::read_to_string(base).unwrap();
+            gidseg_model::run::variant_configs(base, &base_text, v, &text).unwrap_or_else(|e| panic!("{e}"));
         }
     }
 }

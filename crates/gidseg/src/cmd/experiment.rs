@@ -1,6 +1,7 @@
 //! `gidseg experiment`: the paper's comparisons from one command, on the user's data or on simulated
-//! streets: `label-ratio` (models x label ratios x seeds: Tables II and III) and `ablation` (the PIM
-//! and discriminator variants of Table IV).
+//! streets: `label-ratio` (models x label ratios x seeds: Tables II and III), `ablation` (the PIM
+//! and discriminator variants of Table IV) and `variants` (any config switches, one row each).
+//! Pose-less data (LAS / LAZ, PLY, Semantic3D) is cross-validated: the files in a K-fold rotation.
 //!
 //! Every cell (one configuration and seed) is the pipeline a user would run by hand: preprocess at
 //! the cell's label ratio (caches are shared between cells with the same preprocessing), train,
@@ -8,10 +9,12 @@
 //! atomically, so a rerun skips finished cells, resumes a killed training from its last checkpoint,
 //! and the tables always reflect finished cells only.
 
+use super::preprocess::DatasetArg;
 use super::{demo, predict, preprocess, train};
 use anyhow::{Context, Result, bail};
 use gidseg_eval::tables::{self, CellResult};
 use gidseg_geom::units::{Dataset, schema_for};
+use gidseg_io::LabelSchema;
 use gidseg_io::kitti::Sequence;
 use gidseg_model::config::ModelKind;
 use gidseg_model::run::RunConfig;
@@ -33,6 +36,8 @@ pub enum Which {
     LabelRatio(LabelRatioArgs),
     /// GIDSeg without PIM, with PIM at J = 1 and K = 8, 16, 32, at J = 4, K = 16, and with the discriminator (Table IV).
     Ablation(AblationArgs),
+    /// Config variants from a TOML file (`[[variant]]` tables, each a name and the keys it sets), one row each.
+    Variants(VariantsArgs),
 }
 
 #[derive(clap::Args)]
@@ -44,10 +49,19 @@ pub struct DataArgs {
     /// The experiment's folder: data/ (when simulated), caches/, runs/, tables and JSON.
     #[arg(long)]
     pub out: PathBuf,
-    /// A SemanticKITTI-layout root to train and test on (default: simulate the quick demo's
-    /// streets into OUT/data: four training streets, one unseen test street).
+    /// The data to train and test on: a SemanticKITTI-layout root (with --train and --test), or a
+    /// folder of LAS / LAZ, PLY or Semantic3D files (with --dataset and --folds). Default: simulate
+    /// the quick demo's streets into OUT/data (four training streets, one unseen test street).
     #[arg(long)]
     pub root: Option<PathBuf>,
+    /// The layout of --root.
+    #[arg(long, value_enum, default_value = "semantic-kitti")]
+    pub dataset: DatasetArg,
+    /// Pose-less datasets: the files of --root (in name order) in a K-fold rotation: fold f tests
+    /// the files i with i mod K = f and trains on the others (the config's [split] draws the
+    /// validation entries from the training files); tables give the mean over the folds.
+    #[arg(long)]
+    pub folds: Option<usize>,
     /// Sequences preprocessed for training and validation (the config's [split] picks the entries).
     #[arg(long, value_delimiter = ',')]
     pub train: Option<Vec<String>>,
@@ -86,13 +100,28 @@ pub struct AblationArgs {
     pub ratio: f64,
 }
 
-/// One configuration at one seed.
+#[derive(clap::Args)]
+pub struct VariantsArgs {
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// The variants (TOML): `[[variant]]` tables, each with a `name` (its row) and a `set` table of
+    /// dotted config keys and values applied to --config (`"model.init" = "kaiming"`); a variant
+    /// without `set` is the base config. See configs/variants/.
+    #[arg(long)]
+    pub variants: PathBuf,
+    /// The label ratio of every variant.
+    #[arg(long, default_value_t = 0.05)]
+    pub ratio: f64,
+}
+
+/// One configuration at one seed (and, for cross-validated data, one fold).
 struct Cell {
     /// Folder name under runs/.
     name: String,
     row: String,
     column: String,
     seed: u64,
+    fold: Option<usize>,
     config: RunConfig,
 }
 
@@ -105,21 +134,101 @@ fn ratio_label(r: f64) -> String {
 }
 
 /// The data the cells share: where to read, what to train on, what to test on.
-struct Data {
-    root: PathBuf,
-    train: Vec<String>,
-    test: Vec<String>,
+enum Data {
+    /// A SemanticKITTI-layout root: sequences to train on, sequences or scans to test.
+    Kitti { root: PathBuf, train: Vec<String>, test: Vec<String> },
+    /// Pose-less files in a rotation: each fold a folder of links to its training files and one
+    /// to its test files.
+    Folds { dataset: DatasetArg, folds: Vec<Fold> },
+}
+
+struct Fold {
+    train: PathBuf,
+    test: PathBuf,
+}
+
+/// The data files of a pose-less dataset's folder, in name order.
+fn dataset_files(root: &Path, dataset: DatasetArg) -> Result<Vec<PathBuf>> {
+    let exts: &[&str] = match dataset {
+        DatasetArg::Las => &["las", "laz"],
+        DatasetArg::Ply => &["ply"],
+        DatasetArg::Semantic3d => &["txt"],
+        DatasetArg::SemanticKitti => &[],
+    };
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
+        let path = entry?.path();
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        if path.is_file() && ext.is_some_and(|e| exts.contains(&e.as_str())) {
+            files.push(path);
+        }
+    }
+    files.sort();
+    Ok(files)
+}
+
+/// Links `file` (and a Semantic3D file's `.labels` beside it) into `dir`.
+fn link_into(dir: &Path, file: &Path) -> Result<()> {
+    let file = file.canonicalize().with_context(|| format!("resolving {}", file.display()))?;
+    let mut sources = vec![file.clone()];
+    let labels = file.with_extension("labels");
+    if file.extension().is_some_and(|e| e == "txt") && labels.exists() {
+        sources.push(labels);
+    }
+    for src in sources {
+        let dst = dir.join(src.file_name().context("a data file has no name")?);
+        if std::fs::read_link(&dst).ok().as_deref() != Some(src.as_path()) {
+            let _ = std::fs::remove_file(&dst);
+            std::os::unix::fs::symlink(&src, &dst)
+                .with_context(|| format!("linking {} to {}", dst.display(), src.display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// Folders OUT/folds/fK-f/{train,test} of links, for each fold f of a K-fold rotation of the files.
+fn make_folds(out: &Path, root: &Path, dataset: DatasetArg, k: usize) -> Result<Vec<Fold>> {
+    let files = dataset_files(root, dataset)?;
+    if k < 2 || files.len() < k {
+        bail!(
+            "--folds {k} needs at least 2 folds and as many files; {} holds {} data files",
+            root.display(),
+            files.len()
+        );
+    }
+    let mut folds = Vec::new();
+    for f in 0..k {
+        let dir = out.join("folds").join(format!("f{k}-{f}"));
+        let fold = Fold { train: dir.join("train"), test: dir.join("test") };
+        for d in [&fold.train, &fold.test] {
+            std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+        }
+        for (i, file) in files.iter().enumerate() {
+            link_into(if i % k == f { &fold.test } else { &fold.train }, file)?;
+        }
+        folds.push(fold);
+    }
+    Ok(folds)
 }
 
 fn data(args: &DataArgs) -> Result<Data> {
-    match &args.root {
-        Some(root) => {
+    match (&args.root, args.dataset) {
+        (Some(root), DatasetArg::SemanticKitti) => {
             let (Some(train), Some(test)) = (&args.train, &args.test) else {
                 bail!("--root needs --train (sequences to train on) and --test (sequences or SEQ/SCAN entries)");
             };
-            Ok(Data { root: root.clone(), train: train.clone(), test: test.clone() })
+            Ok(Data::Kitti { root: root.clone(), train: train.clone(), test: test.clone() })
         }
-        None => {
+        (Some(root), dataset) => {
+            let Some(k) = args.folds else {
+                bail!("a pose-less --dataset is cross-validated: give --folds K (the files in a K-fold rotation)");
+            };
+            if args.train.is_some() || args.test.is_some() {
+                bail!("--train and --test are for SemanticKITTI roots; --folds chooses the test files");
+            }
+            Ok(Data::Folds { dataset, folds: make_folds(&args.out, root, dataset, k)? })
+        }
+        (None, DatasetArg::SemanticKitti) => {
             let root = args.out.join("data");
             let plan = demo::plan(true);
             println!("simulating the quick demo's streets into {}", root.display());
@@ -127,11 +236,22 @@ fn data(args: &DataArgs) -> Result<Data> {
                 demo::simulate(&root, seq, *seed, *scans)?;
             }
             let ids = |v: &[(String, u64, usize)]| v.iter().map(|s| s.0.clone()).collect::<Vec<_>>();
-            Ok(Data {
+            Ok(Data::Kitti {
                 root,
                 train: args.train.clone().unwrap_or_else(|| ids(&plan.train)),
                 test: args.test.clone().unwrap_or_else(|| ids(&plan.test)),
             })
+        }
+        (None, _) => bail!("--dataset needs --root (the folder of files)"),
+    }
+}
+
+impl Data {
+    /// The folds a cell runs on: each fold of cross-validated data, else one run (None).
+    fn folds(&self) -> Vec<Option<usize>> {
+        match self {
+            Data::Kitti { .. } => vec![None],
+            Data::Folds { folds, .. } => (0..folds.len()).map(Some).collect(),
         }
     }
 }
@@ -161,6 +281,22 @@ fn run_cells(args: &DataArgs, cells: Vec<Cell>) -> Result<Vec<CellResult>> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let data = data(args)?;
+    let cells: Vec<Cell> = cells
+        .into_iter()
+        .flat_map(|c| {
+            data.folds().into_iter().map(move |fold| Cell {
+                name: match fold {
+                    Some(f) => format!("{}-f{f}", c.name),
+                    None => c.name.clone(),
+                },
+                fold,
+                row: c.row.clone(),
+                column: c.column.clone(),
+                seed: c.seed,
+                config: c.config.clone(),
+            })
+        })
+        .collect();
     let mut results = Vec::new();
     let total = cells.len();
     for (i, cell) in cells.into_iter().enumerate() {
@@ -190,11 +326,20 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
     let text = cell.config.to_toml();
     gidseg_io::write_atomic(&config_path, |w| std::io::Write::write_all(w, text.as_bytes()))?;
     // Cells with the same preprocessing (every model at one ratio and seed) share one cache.
-    let cache = args.out.join("caches").join(&cell.config.preprocess.hash()[..16]);
+    let mut cache_name = cell.config.preprocess.hash()[..16].to_string();
+    if let (Data::Folds { folds, .. }, Some(f)) = (data, cell.fold) {
+        cache_name += &format!("-{}", folds.len());
+        cache_name += &format!("-{f}");
+    }
+    let cache = args.out.join("caches").join(cache_name);
+    let (dataset, root, sequences) = match data {
+        Data::Kitti { root, train, .. } => (DatasetArg::SemanticKitti, root.clone(), Some(train.clone())),
+        Data::Folds { dataset, folds } => (*dataset, folds[cell.fold.unwrap_or(0)].train.clone(), None),
+    };
     preprocess::run(preprocess::PreprocessArgs {
-        dataset: preprocess::DatasetArg::SemanticKitti,
-        root: data.root.clone(),
-        sequences: Some(data.train.clone()),
+        dataset,
+        root,
+        sequences,
         config: Some(config_path.clone()),
         out: cache.clone(),
         jobs: None,
@@ -210,22 +355,17 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
     if !finished {
         bail!("interrupted while training {}; the same command resumes it", cell.name);
     }
+    let checkpoint = run_dir.join("best.safetensors");
+    let val_miou = best_val_miou(&checkpoint);
     let pred_dir = dir.join("predictions");
-    let schema = schema_for(Dataset::SemanticKitti, &cell.config.preprocess, &[])?;
-    let mut pairs = Vec::new();
-    for entry in &data.test {
-        // A test entry is a whole sequence ("08") or one of its scans ("00/000002").
-        let (seq, scan) = match entry.split_once('/') {
-            Some((seq, scan)) => (Sequence::new(&data.root, seq), Some(scan)),
-            None => (Sequence::new(&data.root, entry.as_str()), None),
-        };
+    let predict_into = |input: PathBuf, sequences: Option<Vec<String>>| -> Result<()> {
         let pargs = predict::PredictArgs {
-            checkpoint: run_dir.join("best.safetensors"),
-            input: scan.map_or_else(|| data.root.clone(), |s| seq.scan_path(s)),
+            checkpoint: checkpoint.clone(),
+            input,
             out: pred_dir.clone(),
             format: None,
             coverage: predict::CoverageArg::Full,
-            sequences: scan.is_none().then(|| vec![seq.id.clone()]),
+            sequences,
             schema: None,
             force: false,
             force_schema: false,
@@ -236,16 +376,40 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             json: false,
         };
         let report = predict::predict(&pargs, true)?;
-        predict::failures(&report)?;
-        pairs.extend(match scan {
-            Some(s) => gidseg_eval::match_scans(
-                &Sequence::new(&pred_dir, seq.id.as_str()).prediction_path(s),
-                &seq.label_path(s),
-                None,
-            )?,
-            None => gidseg_eval::match_scans(&pred_dir, &data.root, pargs.sequences.as_deref())?,
-        });
+        predict::failures(&report)
+    };
+    let mut pairs = Vec::new();
+    match data {
+        Data::Kitti { root, test, .. } => {
+            for entry in test {
+                // A test entry is a whole sequence ("08") or one of its scans ("00/000002").
+                let (seq, scan) = match entry.split_once('/') {
+                    Some((seq, scan)) => (Sequence::new(root, seq), Some(scan)),
+                    None => (Sequence::new(root, entry.as_str()), None),
+                };
+                let sequences = scan.is_none().then(|| vec![seq.id.clone()]);
+                predict_into(scan.map_or_else(|| root.clone(), |s| seq.scan_path(s)), sequences.clone())?;
+                pairs.extend(match scan {
+                    Some(s) => gidseg_eval::match_scans(
+                        &Sequence::new(&pred_dir, seq.id.as_str()).prediction_path(s),
+                        &seq.label_path(s),
+                        None,
+                    )?,
+                    None => gidseg_eval::match_scans(&pred_dir, root, sequences.as_deref())?,
+                });
+            }
+        }
+        Data::Folds { folds, .. } => {
+            let test = &folds[cell.fold.unwrap_or(0)].test;
+            predict_into(test.clone(), None)?;
+            pairs.extend(gidseg_eval::match_scans(&pred_dir, test, None)?);
+        }
     }
+    // The schema the predictions were written in (the checkpoint's), as `gidseg eval` reads it.
+    let schema = match predict::prediction_schema(&pred_dir) {
+        Some((name, _)) => LabelSchema::load(&name)?,
+        None => schema_for(Dataset::SemanticKitti, &cell.config.preprocess, &[])?,
+    };
     let report = gidseg_eval::evaluate_scans(&pairs, &schema)?;
     Ok(CellResult {
         row: cell.row.clone(),
@@ -256,7 +420,17 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
         miou: report.miou,
         per_class: report.per_class.iter().map(|c| (c.name.clone(), c.iou)).collect(),
         seconds: started.elapsed().as_secs_f64(),
+        val_miou,
+        fold: cell.fold,
     })
+}
+
+/// The best validation mIoU a training recorded with its best checkpoint (None without validation).
+fn best_val_miou(checkpoint: &Path) -> Option<f64> {
+    let meta = std::fs::read(checkpoint.with_extension("safetensors.json")).ok()?;
+    let json: serde_json::Value = serde_json::from_slice(&meta).ok()?;
+    json.get("metrics").filter(|m| !m.is_null())?;
+    json.get("best_miou")?.as_f64()
 }
 
 /// Writes `name.md` and `name.json` into the experiment's folder.
@@ -295,12 +469,14 @@ pub fn label_ratio(args: LabelRatioArgs) -> Result<()> {
                     row: m.title().to_string(),
                     column: ratio_label(r),
                     seed: i,
+                    fold: None,
                     config,
                 });
             }
         }
     }
-    let results = run_cells(&args.data, cells)?;
+    let cells_run = run_cells(&args.data, cells)?;
+    let results = tables::mean_over_folds(&cells_run);
     let rows: Vec<String> = models.iter().map(|m| m.title().to_string()).collect();
     // Cells run in the order given (the most wanted ratio first, say); the table reads ascending.
     let mut sorted = args.ratios.clone();
@@ -318,7 +494,7 @@ pub fn label_ratio(args: LabelRatioArgs) -> Result<()> {
     let json = serde_json::json!({
         "experiment": "label-ratio",
         "summary": tables::summarise(&results, &rows, &columns),
-        "cells": results,
+        "cells": cells_run,
     });
     write_tables(&args.data.out, "label_ratio", &markdown, json)
 }
@@ -337,48 +513,79 @@ pub fn ablation(args: AblationArgs) -> Result<()> {
         ("PIM [J=4, K=16]", "j4k16", 4, 16, true, false),
         ("PIM [J=4, K=16] + Dis", "j4k16dis", 4, 16, true, true),
     ];
-    let column = ratio_label(args.ratio);
+    let mut rows = Vec::new();
+    for (row, folder, j, k, pim, dis) in variants {
+        let mut config = base.clone();
+        config.model.model = ModelKind::Gidseg;
+        config.preprocess.pim.gammas =
+            if j == 1 { vec![25.0] } else { gidseg_geom::pim::gammas_from_radii(&gidseg_geom::pim::DEFAULT_RADII) };
+        config.preprocess.pim.kernels = j;
+        config.preprocess.neighbors.k = k;
+        config.model.pim = pim;
+        config.model.discriminator = dis;
+        rows.push((row.to_string(), folder.to_string(), config));
+    }
+    run_rows(&args.data, &rows, args.ratio, "ablation", "GIDSeg's PIM configurations")
+}
+
+/// Every row (name, folder, config) at `ratio` over the seeds, then the table of the rows, the
+/// validation column first, and the per-class table, as `OUT/{name}.md` and `.json`.
+fn run_rows(data: &DataArgs, rows: &[(String, String, RunConfig)], ratio: f64, name: &str, title: &str) -> Result<()> {
+    let column = ratio_label(ratio);
     let mut cells = Vec::new();
-    for i in 0..args.data.seeds {
-        for (row, folder, j, k, pim, dis) in variants {
-            let mut config = seeded(&base, i, args.ratio);
-            config.model.model = ModelKind::Gidseg;
-            config.preprocess.pim.gammas =
-                if j == 1 { vec![25.0] } else { gidseg_geom::pim::gammas_from_radii(&gidseg_geom::pim::DEFAULT_RADII) };
-            config.preprocess.pim.kernels = j;
-            config.preprocess.neighbors.k = k;
-            config.model.pim = pim;
-            config.model.discriminator = dis;
+    for i in 0..data.seeds {
+        for (row, folder, config) in rows {
+            let mut config = seeded(config, i, ratio);
             config.resolve();
             config.validate().map_err(anyhow::Error::msg)?;
             cells.push(Cell {
                 name: format!("{folder}-s{i}"),
-                row: row.to_string(),
+                row: row.clone(),
                 column: column.clone(),
                 seed: i,
+                fold: None,
                 config,
             });
         }
     }
-    let results = run_cells(&args.data, cells)?;
-    let rows: Vec<String> = variants.iter().map(|v| v.0.to_string()).collect();
+    let cells_run = run_cells(data, cells)?;
+    let results = tables::mean_over_folds(&cells_run);
+    let names: Vec<String> = rows.iter().map(|v| v.0.clone()).collect();
     let markdown = format!(
-        "### GIDSeg's PIM configurations at {column} labels (test scans, mean ± std over {} seed(s), %)\n\n{}",
-        args.data.seeds,
-        tables::ablation_table(&results, &rows, &column),
+        "### {title} at {column} labels (validation, then test scans; mean ± std over {} seed(s), %)\n\n{}\n\
+         ### Per class at {column} labels (test scans)\n\n{}",
+        data.seeds,
+        tables::ablation_table(&results, &names, &column),
+        tables::class_table(&results, &names, &column, &class_names(&results)),
     );
     let json = serde_json::json!({
-        "experiment": "ablation",
-        "summary": tables::summarise(&results, &rows, std::slice::from_ref(&column)),
-        "cells": results,
+        "experiment": name,
+        "summary": tables::summarise(&results, &names, std::slice::from_ref(&column)),
+        "cells": cells_run,
     });
-    write_tables(&args.data.out, "ablation", &markdown, json)
+    write_tables(&data.out, name, &markdown, json)
+}
+
+pub fn variants(args: VariantsArgs) -> Result<()> {
+    if !(args.ratio > 0.0 && args.ratio <= 1.0) {
+        bail!("label ratio {} must lie in (0, 1]", args.ratio);
+    }
+    let (base_path, base_text) = match &args.data.config {
+        Some(p) => (p.clone(), std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        None => (PathBuf::from("configs/experiment-sim.toml"), EXPERIMENT_CONFIG.to_string()),
+    };
+    let text =
+        std::fs::read_to_string(&args.variants).with_context(|| format!("reading {}", args.variants.display()))?;
+    let variants = gidseg_model::run::variant_configs(&base_path, &base_text, &args.variants, &text)
+        .map_err(anyhow::Error::msg)?;
+    run_rows(&args.data, &variants, args.ratio, "variants", "Variants")
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
     match args.which {
         Which::LabelRatio(a) => label_ratio(a),
         Which::Ablation(a) => ablation(a),
+        Which::Variants(a) => variants(a),
     }
 }
 
@@ -392,5 +599,38 @@ mod tests {
         assert_eq!(ratio_label(1.0), "100 %");
         assert_eq!(ratio_label(0.005), "0.5 %");
         assert_eq!(ratio_label(0.1), "10 %");
+    }
+
+    #[test]
+    fn variants_set_dotted_keys_on_the_base() {
+        let dir = std::env::temp_dir().join(format!("gidseg-variants-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("v.toml");
+        std::fs::write(
+            &path,
+            "[[variant]]\nname = \"paper\"\n\n[[variant]]\nname = \"Kaiming, context 256\"\n\
+             [variant.set]\n\"model.init\" = \"kaiming\"\n\"model.global_context\" = 256\n\"train.epochs\" = 3\n",
+        )
+        .unwrap();
+        let base = "[model]\nseg = [64, 32, 16]\n[train]\nepochs = 7\n";
+        let load = |path: &Path| {
+            let text = std::fs::read_to_string(path).unwrap();
+            gidseg_model::run::variant_configs(Path::new("base.toml"), base, path, &text)
+        };
+        let v = load(&path).unwrap();
+        assert_eq!(v.len(), 2);
+        assert_eq!((v[0].0.as_str(), v[0].1.as_str()), ("paper", "paper"));
+        assert_eq!(v[1].1, "kaiming-context-256");
+        assert_eq!((v[0].2.train.epochs, v[1].2.train.epochs), (7, 3));
+        assert_eq!(v[1].2.model.init, gidseg_model::config::InitKind::Kaiming);
+        assert_eq!((v[0].2.model.global_context, v[1].2.model.global_context), (0, 256));
+        assert_eq!(v[1].2.model.seg, vec![64, 32, 16]);
+        // A misspelt key is the config's error, named with the variant.
+        std::fs::write(&path, "[[variant]]\nname = \"x\"\nset = { \"model.initt\" = \"kaiming\" }\n").unwrap();
+        let e = load(&path).unwrap_err();
+        assert!(e.contains("variant `x`") && e.contains("initt"), "{e}");
+        std::fs::write(&path, "[[variant]]\nname = \"a b\"\n[[variant]]\nname = \"a-b\"\n").unwrap();
+        assert!(load(&path).is_err());
+        std::fs::remove_dir_all(&dir).ok();
     }
 }
