@@ -430,10 +430,9 @@ fn write_entry(
     if let Some(idx) = point_index {
         tensors.push(("point_index", Dtype::U32, vec![idx.len()], bytes(idx)));
     }
-    let names: Vec<String> = Feature::ALL.iter().map(|f| format!("feature_{}", f.name())).collect();
-    for (f, name) in Feature::ALL.into_iter().zip(&names) {
+    for f in Feature::ALL {
         if let Some(v) = p.features.get(f) {
-            tensors.push((name.as_str(), Dtype::F32, vec![m, f.width()], bytes(v)));
+            tensors.push((f.cache_tensor(), Dtype::F32, vec![m, f.width()], bytes(v)));
         }
     }
     let views: Vec<(&str, TensorView)> = tensors
@@ -491,7 +490,7 @@ impl Entry {
         let (dense_xyz, dense_intensity) = xyzi(f32s(get("dense_points", Dtype::F32)?.1));
         let metadata = md.metadata().clone().unwrap_or_default();
         let gammas = f32s(get("gammas", Dtype::F32)?.1);
-        let scan = PreparedScan {
+        let mut scan = PreparedScan {
             name: metadata.get("unit").cloned().unwrap_or_default(),
             xyz,
             intensity,
@@ -509,11 +508,10 @@ impl Entry {
             dense_intensity,
             features: Default::default(),
         };
-        let mut scan = scan;
         for f in Feature::ALL {
-            if let Ok(t) = st.tensor(&format!("feature_{}", f.name())) {
+            if let Ok(t) = st.tensor(f.cache_tensor()) {
                 if t.dtype() != Dtype::F32 || t.shape() != [m, f.width()] {
-                    return Err(bad(format!("tensor feature_{} is not F32 [{m}, {}]", f.name(), f.width())));
+                    return Err(bad(format!("tensor {} is not F32 [{m}, {}]", f.cache_tensor(), f.width())));
                 }
                 scan.features.set(f, Some(f32s(t.data())));
             }

@@ -29,6 +29,15 @@ impl Feature {
         }
     }
 
+    /// The name of its tensor in a cache entry.
+    pub fn cache_tensor(self) -> &'static str {
+        match self {
+            Feature::Rgb => "feature_rgb",
+            Feature::Nir => "feature_nir",
+            Feature::Returns => "feature_returns",
+        }
+    }
+
     /// Channels the feature adds to each voxel point.
     pub fn width(self) -> usize {
         match self {
@@ -151,7 +160,8 @@ impl VoxelFeatures {
         }
     }
 
-    /// Every present feature with one row per voxel of `voxels`, else the name of the one that is not.
+    /// Whether every present feature has one row per voxel of `voxels`; the error names the first
+    /// that has not.
     pub fn check_len(&self, voxels: usize) -> Result<(), String> {
         for f in self.present() {
             let got = self.get(f).map_or(0, |v| v.len());
@@ -164,19 +174,6 @@ impl VoxelFeatures {
             }
         }
         Ok(())
-    }
-
-    /// The features of the voxels `keep` (in that order), as a subset cloud's.
-    pub fn select(&self, keep: &[u32]) -> Self {
-        let mut out = VoxelFeatures::default();
-        for f in self.present() {
-            let (w, values) = (f.width(), self.get(f).expect("present"));
-            out.set(
-                f,
-                Some(keep.iter().flat_map(|&v| values[v as usize * w..(v as usize + 1) * w].iter().copied()).collect()),
-            );
-        }
-        out
     }
 }
 
@@ -205,9 +202,7 @@ mod tests {
         f.push_row(&[Feature::Nir, Feature::Rgb], 1, &mut row);
         assert_eq!(row, vec![100.0 / 255.0, 0.0, 1.0, 0.0]);
         assert_eq!(width(&[Feature::Nir, Feature::Rgb, Feature::Returns]), 6);
-        let s = f.select(&[1]);
-        assert_eq!(s.rgb.as_deref(), Some(&[0.0, 1.0, 0.0][..]));
-        assert!(s.check_len(1).is_ok() && f.check_len(3).is_err());
+        assert!(f.check_len(2).is_ok() && f.check_len(3).is_err());
 
         let plain = PointCloud { xyz: vec![[0.0; 3]], intensity: vec![0.0], ..Default::default() };
         let none = VoxelFeatures::average(&plain, &[0], &[0], 1);

@@ -403,19 +403,23 @@ pub fn prepare_unit(
 /// frame (the cloud's own origin plus that centre).
 fn tile_cloud(cloud: &PointCloud, tile: &Tile) -> (PointCloud, [f64; 3]) {
     let c = tile.center;
+    // The tile's points of one attribute.
+    fn pick<T: Copy>(v: &[T], points: &[u32]) -> Vec<T> {
+        points.iter().map(|&i| v[i as usize]).collect()
+    }
+    let p = &tile.points;
     let sub = PointCloud {
-        xyz: tile
-            .points
+        xyz: p
             .iter()
             .map(|&i| {
-                let p = cloud.xyz[i as usize];
-                [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
+                let q = cloud.xyz[i as usize];
+                [q[0] - c[0], q[1] - c[1], q[2] - c[2]]
             })
             .collect(),
-        intensity: tile.points.iter().map(|&i| cloud.intensity[i as usize]).collect(),
-        rgb: cloud.rgb.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
-        nir: cloud.nir.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
-        returns: cloud.returns.as_ref().map(|c| tile.points.iter().map(|&i| c[i as usize]).collect()),
+        intensity: pick(&cloud.intensity, p),
+        rgb: cloud.rgb.as_deref().map(|v| pick(v, p)),
+        nir: cloud.nir.as_deref().map(|v| pick(v, p)),
+        returns: cloud.returns.as_deref().map(|v| pick(v, p)),
         ..Default::default()
     };
     (sub, std::array::from_fn(|a| cloud.origin[a] + c[a] as f64))

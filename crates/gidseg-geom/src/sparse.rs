@@ -52,7 +52,7 @@ pub fn sample_sparse(classes: &[u16], ranks: &[u64], ratio: f64) -> Vec<u16> {
         if pts.is_empty() {
             continue;
         }
-        let keep = ((ratio * pts.len() as f64).round() as usize).clamp(1, pts.len());
+        let keep = budget(ratio, pts.len());
         if keep < pts.len() {
             pts.select_nth_unstable(keep - 1);
         }

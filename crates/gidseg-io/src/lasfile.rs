@@ -556,13 +556,10 @@ pub fn describe(path: &Path) -> Result<LasHeader> {
     let t = h.transforms();
     let records: Vec<&las::Vlr> = h.vlrs().iter().chain(h.evlrs()).collect();
     let text = |data: &[u8]| String::from_utf8_lossy(data).trim_end_matches('\0').trim().to_string();
-    let wkt = records.iter().find(|v| v.user_id == "LASF_Projection" && v.record_id == 2112).map(|v| text(&v.data));
+    let wkt = projection_record(h, WKT_RECORD).map(|v| text(&v.data));
     let crs = match wkt {
         Some(w) => Some(wkt_name(&w).unwrap_or(w)),
-        None => records
-            .iter()
-            .any(|v| v.user_id == "LASF_Projection" && v.record_id == 34735)
-            .then(|| "GeoTIFF keys".to_string()),
+        None => projection_record(h, GEOTIFF_KEYS_RECORD).map(|_| "GeoTIFF keys".to_string()),
     };
     // Extra bytes descriptors: 192 bytes each, the name at bytes 4..36.
     let extra_dimensions = records
@@ -585,14 +582,21 @@ pub fn describe(path: &Path) -> Result<LasHeader> {
     })
 }
 
+/// `LASF_Projection` record ids: the OGC WKT definition and the GeoTIFF key directory.
+const WKT_RECORD: u16 = 2112;
+const GEOTIFF_KEYS_RECORD: u16 = 34735;
+
+/// The header's `LASF_Projection` VLR or EVLR of record `id`.
+fn projection_record(h: &las::Header, id: u16) -> Option<&las::Vlr> {
+    h.vlrs().iter().chain(h.evlrs()).find(|v| v.user_id == "LASF_Projection" && v.record_id == id)
+}
+
 /// The units of a LAS header's CRS: its WKT record where it has one, else its GeoTIFF keys.
 fn crs_units(h: &las::Header) -> crate::crs::CrsUnits {
-    let records: Vec<&las::Vlr> = h.vlrs().iter().chain(h.evlrs()).collect();
-    let projection = |id: u16| records.iter().find(|v| v.user_id == "LASF_Projection" && v.record_id == id);
-    if let Some(w) = projection(2112) {
+    if let Some(w) = projection_record(h, WKT_RECORD) {
         return crate::crs::units_from_wkt(String::from_utf8_lossy(&w.data).trim_end_matches('\0'));
     }
-    match projection(34735) {
+    match projection_record(h, GEOTIFF_KEYS_RECORD) {
         Some(k) => {
             let keys: Vec<u16> = k.data.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect();
             crate::crs::units_from_geotiff_keys(&keys)

@@ -147,35 +147,10 @@ struct Fold {
     test: PathBuf,
 }
 
-/// The data files of a pose-less dataset's folder, in name order.
-fn dataset_files(root: &Path, dataset: DatasetArg) -> Result<Vec<PathBuf>> {
-    let exts: &[&str] = match dataset {
-        DatasetArg::Las => &["las", "laz"],
-        DatasetArg::Ply => &["ply"],
-        DatasetArg::Semantic3d => &["txt"],
-        DatasetArg::SemanticKitti => &[],
-    };
-    let mut files = Vec::new();
-    for entry in std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
-        let path = entry?.path();
-        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
-        if path.is_file() && ext.is_some_and(|e| exts.contains(&e.as_str())) {
-            files.push(path);
-        }
-    }
-    files.sort();
-    Ok(files)
-}
-
-/// Links `file` (and a Semantic3D file's `.labels` beside it) into `dir`.
-fn link_into(dir: &Path, file: &Path) -> Result<()> {
-    let file = file.canonicalize().with_context(|| format!("resolving {}", file.display()))?;
-    let mut sources = vec![file.clone()];
-    let labels = file.with_extension("labels");
-    if file.extension().is_some_and(|e| e == "txt") && labels.exists() {
-        sources.push(labels);
-    }
-    for src in sources {
+/// Links each of `files` into `dir` (a link already pointing there is kept).
+fn link_into(dir: &Path, files: &[PathBuf]) -> Result<()> {
+    for file in files {
+        let src = file.canonicalize().with_context(|| format!("resolving {}", file.display()))?;
         let dst = dir.join(src.file_name().context("a data file has no name")?);
         if std::fs::read_link(&dst).ok().as_deref() != Some(src.as_path()) {
             let _ = std::fs::remove_file(&dst);
@@ -188,7 +163,9 @@ fn link_into(dir: &Path, file: &Path) -> Result<()> {
 
 /// Folders OUT/folds/fK-f/{train,test} of links, for each fold f of a K-fold rotation of the files.
 fn make_folds(out: &Path, root: &Path, dataset: DatasetArg, k: usize) -> Result<Vec<Fold>> {
-    let files = dataset_files(root, dataset)?;
+    // The dataset's files as preprocessing finds them (name order), each with what it is read
+    // from (a Semantic3D cloud's .labels beside it).
+    let files = gidseg_geom::units::discover(dataset.into(), root, None, &gidseg_geom::config::Config::default())?;
     if k < 2 || files.len() < k {
         bail!(
             "--folds {k} needs at least 2 folds and as many files; {} holds {} data files",
@@ -203,8 +180,8 @@ fn make_folds(out: &Path, root: &Path, dataset: DatasetArg, k: usize) -> Result<
         for d in [&fold.train, &fold.test] {
             std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
         }
-        for (i, file) in files.iter().enumerate() {
-            link_into(if i % k == f { &fold.test } else { &fold.train }, file)?;
+        for (i, unit) in files.iter().enumerate() {
+            link_into(if i % k == f { &fold.test } else { &fold.train }, &unit.sources)?;
         }
         folds.push(fold);
     }
@@ -328,8 +305,7 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
     // Cells with the same preprocessing (every model at one ratio and seed) share one cache.
     let mut cache_name = cell.config.preprocess.hash()[..16].to_string();
     if let (Data::Folds { folds, .. }, Some(f)) = (data, cell.fold) {
-        cache_name += &format!("-{}", folds.len());
-        cache_name += &format!("-{f}");
+        cache_name += &format!("-{}-{f}", folds.len());
     }
     let cache = args.out.join("caches").join(cache_name);
     let (dataset, root, sequences) = match data {
