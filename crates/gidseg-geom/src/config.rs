@@ -77,11 +77,25 @@ pub struct AccumulateConfig {
     pub crop_radius: f32,
     /// Sub-map tile of pose-less clouds, metres (x, y, z); the paper's for Semantic3D.
     pub submap: [f32; 3],
+    /// Groups of scans (`00/000012`) that lend each other no sparse labels: a neighbour's
+    /// annotation joins a local map only where the neighbour is in the centre scan's group (the
+    /// scans in no group are one group). A run config's `[split] val` is one group, and an
+    /// experiment's test scans another, so that no training map carries a held-out scan's labels.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub label_groups: Vec<Vec<String>>,
+}
+
+impl AccumulateConfig {
+    /// Whether scan `neighbour`'s sparse labels may join the local map of scan `centre`.
+    pub fn lends_labels(&self, centre: &str, neighbour: &str) -> bool {
+        let group = |id: &str| self.label_groups.iter().position(|g| g.iter().any(|s| s == id));
+        group(centre) == group(neighbour)
+    }
 }
 
 impl Default for AccumulateConfig {
     fn default() -> Self {
-        AccumulateConfig { window: 2, crop_radius: 30.0, submap: [40.0, 40.0, 10.0] }
+        AccumulateConfig { window: 2, crop_radius: 30.0, submap: [40.0, 40.0, 10.0], label_groups: Vec::new() }
     }
 }
 
@@ -254,6 +268,16 @@ impl Config {
     }
 
     /// SHA-256 (hex) of everything that shapes a cache entry: the config and the cache format version.
+    /// Makes `scans` a label group of their own (see [`AccumulateConfig::label_groups`]), unless they
+    /// are one already, there are none, or the local maps are single scans (window 0: no scan takes
+    /// another's labels, and the cache stays the same whatever the split).
+    pub fn hold_out(&mut self, scans: &[String]) {
+        let groups = &mut self.accumulate.label_groups;
+        if self.accumulate.window > 0 && !scans.is_empty() && !groups.iter().any(|g| g == scans) {
+            groups.push(scans.to_vec());
+        }
+    }
+
     pub fn hash(&self) -> String {
         let mut h = Sha256::new();
         h.update(CACHE_FORMAT_VERSION.to_le_bytes());

@@ -303,8 +303,10 @@ pub fn prepare_unit(
                 let raw = map.cloud.labels.as_ref().map(|l| &l[at..at + n]);
                 let scan_id = format!("{}/{name}", seq.id);
                 let xyz = &map.cloud.xyz[at..at + n];
+                // A neighbour of another split (a validation scan beside a training one) lends no labels.
+                let annotate = with_labels && cfg.accumulate.lends_labels(&unit.id, &scan_id);
                 let (c, s) =
-                    classes_and_sparse(raw, xyz, &seq.label_path(name), schema, cfg, dataset, &scan_id, with_labels)?;
+                    classes_and_sparse(raw, xyz, &seq.label_path(name), schema, cfg, dataset, &scan_id, annotate)?;
                 if at == 0 {
                     annotation = Some((raw.map_or_else(|| vec![0; n], |r| r.to_vec()), s.clone()));
                 }

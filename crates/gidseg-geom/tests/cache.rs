@@ -333,3 +333,31 @@ fn an_ign_tiles_colour_nir_and_returns_reach_its_voxels_and_read_back() {
         }
     }
 }
+
+#[test]
+fn a_held_out_scan_lends_no_labels_to_its_neighbours_maps() {
+    // Window 1: scan 1's map holds scans 0-2. Holding scan 2 out (a validation scan beside training
+    // scans) takes its labels out of scans 1's map and scan 1's out of its own; scan 0 sees neither.
+    let mut cfg = Config::default();
+    cfg.accumulate.window = 1;
+    let (_d, _root, out, _seq, s) = fresh(&cfg);
+    assert_eq!(s.failed.len(), 0, "{:?}", s.failed);
+    let mut held = cfg.clone();
+    held.hold_out(&["00/000002".to_string()]);
+    held.hold_out(&["00/000002".to_string()]);
+    assert_eq!(held.accumulate.label_groups.len(), 1, "a group is added once");
+    assert_ne!(held.hash(), cfg.hash(), "the groups change the cache");
+    let (_d2, _root2, out2, _seq2, s2) = fresh(&held);
+    assert_eq!(s2.failed.len(), 0, "{:?}", s2.failed);
+    let annotated = |dir: &Path, t: usize| Entry::read(&dir.join(format!("00/{t:06}.safetensors"))).unwrap().scan;
+    let (a0, b0) = (annotated(&out, 0), annotated(&out2, 0));
+    assert_eq!(a0.targets, b0.targets, "scan 0's map has no held-out neighbour");
+    for t in [1, 2] {
+        let (all, own) = (annotated(&out, t), annotated(&out2, t));
+        assert_eq!(all.labels, own.labels, "dense labels (for validation) are kept");
+        assert!(own.annotated() < all.annotated(), "scan {t}: {} of {} annotated", own.annotated(), all.annotated());
+    }
+    // The centre's own annotation is the same either way: every target left is one it had.
+    let (all, own) = (annotated(&out, 2), annotated(&out2, 2));
+    assert!(own.targets.iter().zip(&all.targets).all(|(o, a)| *o == gidseg_io::schema::IGNORE || o == a));
+}

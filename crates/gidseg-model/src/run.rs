@@ -48,13 +48,15 @@ impl RunConfig {
     }
 
     /// Copies what the network takes from the preprocessing (J, K) into the model section, and a
-    /// baseline's own learning rate (`model.<name>.lr`) into `train.lr`.
+    /// baseline's own learning rate (`model.<name>.lr`) into `train.lr`, and `[split] val` into the
+    /// preprocessing's label groups (a training scan's local map takes no validation scan's labels).
     pub fn resolve(&mut self) {
         self.model.pim_j = self.preprocess.pim.kernels;
         self.model.pim_k = self.preprocess.neighbors.k;
         if let Some(lr) = self.model.baseline_lr() {
             self.train.lr = lr;
         }
+        self.preprocess.hold_out(&self.split.val);
     }
 
     pub fn validate(&self) -> Result<(), String> {
@@ -183,6 +185,22 @@ mod tests {
         let back = RunConfig::parse(Path::new("t.toml"), &cfg.to_toml()).unwrap();
         assert_eq!(back, cfg);
         assert_eq!(RunConfig::from_json(&cfg.to_json()).unwrap(), cfg);
+    }
+
+    #[test]
+    fn validation_scans_are_a_label_group_of_their_own_once() {
+        let text = "[split]\ntrain = [\"00/000000\"]\nval = [\"00/000001\"]\n";
+        let cfg = RunConfig::parse(Path::new("x.toml"), text).unwrap();
+        assert_eq!(cfg.preprocess.accumulate.label_groups, vec![vec!["00/000001".to_string()]]);
+        assert!(!cfg.preprocess.accumulate.lends_labels("00/000000", "00/000001"));
+        assert!(cfg.preprocess.accumulate.lends_labels("00/000000", "00/000002"), "scans in no group share");
+        // Written out and read back (a checkpoint's config), the group is not doubled.
+        let back = RunConfig::parse(Path::new("y.toml"), &cfg.to_toml()).unwrap();
+        assert_eq!(back.preprocess.hash(), cfg.preprocess.hash());
+        // Maps of single scans take no neighbour's labels: the split leaves the cache as it is.
+        let single =
+            RunConfig::parse(Path::new("z.toml"), &format!("{text}[preprocess.accumulate]\nwindow = 0\n")).unwrap();
+        assert!(single.preprocess.accumulate.label_groups.is_empty());
     }
 
     #[test]

@@ -98,6 +98,10 @@ pub struct AblationArgs {
     /// The label ratio of every variant.
     #[arg(long, default_value_t = 0.05)]
     pub ratio: f64,
+    /// Only these variants, by row number (1 = the file's first), comma-separated: a grid filled in
+    /// pieces, or more seeds of the rows validation chose (default: every variant).
+    #[arg(long, value_delimiter = ',')]
+    pub rows: Option<Vec<usize>>,
 }
 
 #[derive(clap::Args)]
@@ -112,6 +116,10 @@ pub struct VariantsArgs {
     /// The label ratio of every variant.
     #[arg(long, default_value_t = 0.05)]
     pub ratio: f64,
+    /// Only these variants, by row number (1 = the file's first), comma-separated: a grid filled in
+    /// pieces, or more seeds of the rows validation chose (default: every variant).
+    #[arg(long, value_delimiter = ',')]
+    pub rows: Option<Vec<usize>>,
 }
 
 /// One configuration at one seed (and, for cross-validated data, one fold).
@@ -258,8 +266,17 @@ fn run_cells(args: &DataArgs, cells: Vec<Cell>) -> Result<Vec<CellResult>> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let data = data(args)?;
+    // Test scans of a training sequence lend their labels to no training scan's local map.
+    let test_scans: Vec<String> = match &data {
+        Data::Kitti { test, .. } => test.iter().filter(|t| t.contains('/')).cloned().collect(),
+        Data::Folds { .. } => Vec::new(),
+    };
     let cells: Vec<Cell> = cells
         .into_iter()
+        .map(|mut c| {
+            c.config.preprocess.hold_out(&test_scans);
+            c
+        })
         .flat_map(|c| {
             data.folds().into_iter().map(move |fold| Cell {
                 name: match fold {
@@ -554,6 +571,15 @@ pub fn variants(args: VariantsArgs) -> Result<()> {
         std::fs::read_to_string(&args.variants).with_context(|| format!("reading {}", args.variants.display()))?;
     let variants = gidseg_model::run::variant_configs(&base_path, &base_text, &args.variants, &text)
         .map_err(anyhow::Error::msg)?;
+    let variants = match &args.rows {
+        None => variants,
+        Some(rows) => {
+            if let Some(r) = rows.iter().find(|&&r| r == 0 || r > variants.len()) {
+                bail!("--rows {r}: {} holds variants 1 to {}", args.variants.display(), variants.len());
+            }
+            variants.into_iter().enumerate().filter(|(i, _)| rows.contains(&(i + 1))).map(|(_, v)| v).collect()
+        }
+    };
     run_rows(&args.data, &variants, args.ratio, "variants", "Variants")
 }
 
