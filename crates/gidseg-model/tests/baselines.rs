@@ -101,9 +101,9 @@ fn fit(kind: ModelKind, epochs: usize) -> Option<(f64, f64)> {
 fn each_baseline_fits_one_real_scan() {
     // One after another, so that each has the machine's threads.
     for (kind, floor) in [(ModelKind::Dgcnn, 0.90), (ModelKind::Pointnet, 0.90), (ModelKind::Pointnet2, 0.90)] {
-        if let Some((acc, secs)) = fit(kind, EPOCHS) {
+        // Speed is the benchmarks' business (a loaded machine is slower); the time is printed only.
+        if let Some((acc, _secs)) = fit(kind, EPOCHS) {
             assert!(acc >= floor, "{kind:?}: voxel accuracy {acc:.3} below {floor}");
-            assert!(secs < 60.0, "{kind:?}: took {secs:.1} s");
         }
     }
 }
