@@ -20,6 +20,7 @@ pub mod network;
 pub mod optim;
 pub mod params;
 pub mod predict;
+pub mod pseudo;
 pub mod run;
 mod simd;
 pub mod step;

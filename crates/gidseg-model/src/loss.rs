@@ -10,7 +10,8 @@ pub fn softplus(x: &Tensor) -> Result<Tensor> {
 
 /// Mean cross-entropy over the annotated rows only (`targets[i] == IGNORE` rows are skipped),
 /// optionally weighted by class (`sum w_y * nll / sum w_y`, as PyTorch's weighted mean).
-/// `None` when no row of the batch is annotated.
+/// A target `C + c` (`C` the logits' classes) is a pseudo-label of class `c` ([`crate::pseudo`]),
+/// weighted by `class_weights[C + c]`. `None` when no row of the batch is annotated.
 pub fn segmentation_loss(logits: &Tensor, targets: &[u16], class_weights: Option<&[f32]>) -> Result<Option<Tensor>> {
     let rows: Vec<u32> = (0..targets.len() as u32).filter(|&i| targets[i as usize] != IGNORE).collect();
     if rows.is_empty() {
@@ -18,7 +19,8 @@ pub fn segmentation_loss(logits: &Tensor, targets: &[u16], class_weights: Option
     }
     let dev = logits.device();
     let picked = logits.index_select(&Tensor::from_slice(&rows, rows.len(), dev)?, 0)?;
-    let y: Vec<u32> = rows.iter().map(|&i| targets[i as usize] as u32).collect();
+    let classes = logits.dim(1)? as u32;
+    let y: Vec<u32> = rows.iter().map(|&i| targets[i as usize] as u32 % classes).collect();
     let y = Tensor::from_slice(&y, (y.len(), 1), dev)?;
     let logp = candle_nn::ops::log_softmax(&picked, 1)?;
     let nll = logp.gather(&y, 1)?.squeeze(1)?.neg()?;
@@ -77,6 +79,9 @@ mod tests {
         assert!(segmentation_loss(&logits, &[IGNORE; 3], None).unwrap().is_none());
         let w = segmentation_loss(&logits, &[0, IGNORE, 2], Some(&[1.0, 1.0, 3.0])).unwrap().unwrap();
         assert!((scalar(&w).unwrap() - (row0 + 3.0 * row2) / 4.0).abs() < 1e-6);
+        // Row 2 as a pseudo-label of class 2 (target 3 + 2), at half its class's weight.
+        let p = segmentation_loss(&logits, &[0, IGNORE, 5], Some(&[1.0, 1.0, 3.0, 0.5, 0.5, 1.5])).unwrap().unwrap();
+        assert!((scalar(&p).unwrap() - (row0 + 1.5 * row2) / 2.5).abs() < 1e-6);
     }
 
     #[test]

@@ -12,6 +12,7 @@ use crate::error::ModelError;
 use crate::infer::{build_network, model_weights, predict_voxels, voxel_order};
 use crate::model::Network;
 use crate::optim::AdamConfig;
+use crate::pseudo::{PseudoLabels, SelfTraining};
 use crate::step::{StepLosses, Trainer};
 use candle_core::Device;
 use gidseg_eval::{ConfusionMatrix, Metrics};
@@ -54,6 +55,8 @@ pub struct TrainConfig {
     /// 0 = the paper's plain uniform samples.
     pub rare_class_max: usize,
     pub augment: Augment,
+    /// Self-training on pseudo-labels of the unannotated voxels (off by default).
+    pub self_training: SelfTraining,
     /// Seed of sampling, augmentation, dropout and initialisation.
     pub seed: u64,
     /// Validate every this many epochs (and after the last).
@@ -75,6 +78,7 @@ impl Default for TrainConfig {
             class_weight_power: 0.5,
             rare_class_max: 0,
             augment: Augment::default(),
+            self_training: SelfTraining::default(),
             seed: 0,
             validate_every: 1,
         }
@@ -89,7 +93,7 @@ impl TrainConfig {
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return Err("train.lr must be a positive number".into());
         }
-        Ok(())
+        self.self_training.validate()
     }
 
     fn adam(&self) -> AdamConfig {
@@ -112,6 +116,7 @@ fn stream(seed: u64, purpose: u64, position: u64) -> ChaCha8Rng {
 const SHUFFLE: u64 = 1;
 const STEP: u64 = 2;
 const VALIDATE: u64 = 3;
+const PSEUDO: u64 = 4;
 
 /// Everything `train` needs besides the data.
 pub struct TrainSetup<'a> {
@@ -129,9 +134,25 @@ pub struct TrainSetup<'a> {
 
 /// What the loop reports as it goes (for a progress bar).
 pub enum Progress<'a> {
-    Start { total_steps: u64, done_steps: u64 },
-    Step { step: u64, losses: &'a StepLosses, epoch: usize },
-    Epoch { epoch: usize, metrics: Option<&'a Metrics>, mean_loss: f64 },
+    Start {
+        total_steps: u64,
+        done_steps: u64,
+    },
+    Step {
+        step: u64,
+        losses: &'a StepLosses,
+        epoch: usize,
+    },
+    Epoch {
+        epoch: usize,
+        metrics: Option<&'a Metrics>,
+        mean_loss: f64,
+    },
+    /// A round of pseudo-labels made (or read back) after `epoch` epochs.
+    Pseudo {
+        epoch: usize,
+        stats: &'a crate::pseudo::PseudoStats,
+    },
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -262,6 +283,10 @@ pub fn train(
     let last_path = setup.out.join("last.safetensors");
     let best_path = setup.out.join("best.safetensors");
     let log_path = setup.out.join("log.jsonl");
+    let pseudo_path = setup.out.join("pseudo.safetensors");
+    let st = &tcfg.self_training;
+    let pseudo_weights = st.enabled().then(|| st.weights(weights.as_deref(), classes));
+    let mut pseudo: Option<PseudoLabels> = None;
 
     let steps_per_epoch = (train_scans.len() * tcfg.samples_per_scan).div_ceil(tcfg.batch_size);
     let total_steps = (steps_per_epoch * tcfg.epochs) as u64;
@@ -292,6 +317,9 @@ pub fn train(
             "{} already holds a run; pass --resume to continue it or choose another --out",
             setup.out.display()
         )));
+    } else {
+        // A fresh run remakes its pseudo-labels.
+        let _ = std::fs::remove_file(&pseudo_path);
     }
 
     let save = |trainer: &Trainer, path: &Path, with_state: bool, info: CheckpointInfo| -> Result<(), ModelError> {
@@ -326,6 +354,35 @@ pub fn train(
     progress(Progress::Start { total_steps, done_steps: step });
     let mut interrupted = false;
     'epochs: while epoch < tcfg.epochs {
+        // The round of pseudo-labels this epoch trains on: read back where a run made it before it
+        // stopped, else made now from the network as it stands at the epoch's start.
+        if let Some(r) = st.refresh_for(epoch, tcfg.epochs)
+            && pseudo.as_ref().map(|p| p.epoch) != Some(r)
+        {
+            let round = match PseudoLabels::read(&pseudo_path, r, train_scans)? {
+                Some(round) => round,
+                None if epoch == r && skip_in_epoch == 0 => {
+                    let mut rng = stream(tcfg.seed, PSEUDO, r as u64);
+                    let round =
+                        crate::pseudo::make(&trainer.net, train_scans, setup.n_v, st, r, &mut rng, &setup.device)?;
+                    round.write(&pseudo_path, train_scans)?;
+                    round
+                }
+                None => {
+                    return Err(ModelError::Config(format!(
+                        "{}: the pseudo-labels of epoch {r} are missing; start the run again in a new folder",
+                        pseudo_path.display()
+                    )));
+                }
+            };
+            let s = round.stats(train_scans, classes);
+            progress(Progress::Pseudo { epoch: r, stats: &s });
+            if epoch == r && skip_in_epoch == 0 {
+                append_log(&log_path, &serde_json::json!({"kind": "pseudo", "epoch": r, "step": step, "stats": s}))?;
+            }
+            pseudo = Some(round);
+        }
+        let weights = if pseudo.is_some() { pseudo_weights.as_deref() } else { weights.as_deref() };
         // The epoch's sample plan: every scan `samples_per_scan` times, shuffled.
         let mut plan: Vec<usize> =
             (0..train_scans.len()).flat_map(|s| std::iter::repeat_n(s, tcfg.samples_per_scan)).collect();
@@ -348,13 +405,16 @@ pub fn train(
                 .map(|&s| {
                     let scan = &train_scans[s];
                     let idx = voxel_order(training_sample(scan.len(), setup.n_v, &rare[s], &mut rng));
-                    gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)))
+                    let mut rows = gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)));
+                    if let Some(p) = &pseudo {
+                        p.fill(s, &idx, &mut rows.targets);
+                    }
+                    rows
                 })
                 .collect();
             let lr = tcfg.lr_at(step, total_steps);
             let (pim_dim, k) = (train_scans[0].pim_dim(), train_scans[0].k);
-            let losses =
-                trainer.step_samples(&samples, pim_dim, k, weights.as_deref(), lr, &mut rng, &pools, &setup.device)?;
+            let losses = trainer.step_samples(&samples, pim_dim, k, weights, lr, &mut rng, &pools, &setup.device)?;
             step += 1;
             if let Some(l) = losses {
                 loss_sum += l.total;

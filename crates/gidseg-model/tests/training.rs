@@ -183,3 +183,55 @@ fn corrupt_and_mismatched_checkpoints_are_clear_errors() {
     let err = load_network(&best, &wider, &Device::Cpu).err().unwrap().to_string();
     assert!(err.contains("shape"), "{err}");
 }
+
+#[test]
+fn self_training_labels_half_the_unannotated_voxels_and_resumes_on_the_same_curve() {
+    let model = small_model();
+    let plain = TrainConfig { epochs: 4, batch_size: 2, samples_per_scan: 2, ..Default::default() };
+    let mut tcfg = plain.clone();
+    tcfg.self_training = gidseg_model::pseudo::SelfTraining { start: 0.5, every: 1, ..Default::default() };
+    let scans = vec![toy_scan(1, 300), toy_scan(2, 300)];
+    let dir = tempfile::tempdir().unwrap();
+    let stop = AtomicBool::new(false);
+    let base = dir.path().join("plain");
+    train(&setup(&model, &plain, &base, false), &scans, &[], &stop, &mut |_| {}).unwrap();
+    let full = dir.path().join("full");
+    let mut rounds = Vec::new();
+    train(&setup(&model, &tcfg, &full, false), &scans, &[], &stop, &mut |p| {
+        if let Progress::Pseudo { epoch, stats } = p {
+            rounds.push((epoch, *stats));
+        }
+    })
+    .unwrap();
+    assert_eq!(rounds.iter().map(|r| r.0).collect::<Vec<_>>(), vec![2, 3], "a round after epochs 2 and 3");
+    for (_, s) in &rounds {
+        // 420 unannotated voxels; half of each (class, ring) group, rounded up.
+        assert_eq!(s.unannotated, 420);
+        assert!(s.labelled >= 210 && s.labelled <= 230, "{s:?}");
+        assert_eq!(s.checked, s.labelled, "the toy scans are densely labelled");
+    }
+    let (reference, without) = (losses(&full.join("log.jsonl")), losses(&base.join("log.jsonl")));
+    assert_eq!(reference[..4], without[..4], "the first two epochs train on the annotations alone");
+    assert_ne!(reference[4..], without[4..], "then the pseudo-labels join the loss");
+    assert!(full.join("pseudo.safetensors").is_file());
+
+    // Interrupted in epoch 3 (after the round of epoch 2 was made) and resumed: the same curve.
+    let split = dir.path().join("split");
+    let stopping = AtomicBool::new(false);
+    let mut seen = 0;
+    train(&setup(&model, &tcfg, &split, false), &scans, &[], &stopping, &mut |p| {
+        if let Progress::Step { .. } = p {
+            seen += 1;
+            if seen == 5 {
+                stopping.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+        }
+    })
+    .unwrap();
+    train(&setup(&model, &tcfg, &split, true), &scans, &[], &stop, &mut |_| {}).unwrap();
+    let curve = losses(&split.join("log.jsonl"));
+    assert_eq!(curve.len(), reference.len());
+    for (a, b) in curve.iter().zip(&reference) {
+        assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "resumed curve {curve:?} vs {reference:?}");
+    }
+}

@@ -84,6 +84,13 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     if train_set.is_empty() {
         bail!("{}: every entry is in the validation split; nothing to train on", cache.display());
     }
+    if split.val.is_empty() && cfg.preprocess.accumulate.window > 0 && val_set.iter().any(|e| e.scan.name.contains('/'))
+    {
+        eprintln!(
+            "warning: the validation scans chosen by split.val_every lend their sparse labels to the local maps of              the training scans beside them (accumulate.window = {}); list them in [split] val to keep them apart",
+            cfg.preprocess.accumulate.window
+        );
+    }
     for f in &cfg.model.features {
         // A feature with one value everywhere teaches nothing: the files have the field, unfilled.
         let mut values = train_set.iter().flat_map(|e| e.scan.features.get(*f).unwrap_or_default().iter());
@@ -201,6 +208,10 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
                 .map_or(String::new(), |m| format!(", val mIoU {:.1} % OA {:.1} %", 100.0 * m.miou, 100.0 * m.oa));
             let line = format!("epoch {epoch}: loss {mean_loss:.4}{val}");
             // A hidden bar (no terminal: a log, CI) prints nothing, but the epochs belong in the log.
+            if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+        }
+        Progress::Pseudo { epoch, stats } => {
+            let line = format!("pseudo-labels after epoch {epoch}: {}", stats.describe());
             if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
         }
     });
