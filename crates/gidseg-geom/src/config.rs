@@ -77,7 +77,7 @@ pub struct AccumulateConfig {
     pub crop_radius: f32,
     /// Sub-map tile of pose-less clouds, metres (x, y, z); the paper's for Semantic3D.
     pub submap: [f32; 3],
-    /// Groups of scans (`00/000012`) that lend each other no sparse labels: a neighbour's
+    /// Groups of scans (`00/000012`, or a whole sequence `08`) that lend each other no sparse labels: a neighbour's
     /// annotation joins a local map only where the neighbour is in the centre scan's group (the
     /// scans in no group are one group). A run config's `[split] val` is one group, and an
     /// experiment's test scans another, so that no training map carries a held-out scan's labels.
@@ -88,7 +88,12 @@ pub struct AccumulateConfig {
 impl AccumulateConfig {
     /// Whether scan `neighbour`'s sparse labels may join the local map of scan `centre`.
     pub fn lends_labels(&self, centre: &str, neighbour: &str) -> bool {
-        let group = |id: &str| self.label_groups.iter().position(|g| g.iter().any(|s| s == id));
+        // A group names a scan (`00/000012`) or a whole sequence (`08`).
+        let sequence = |id: &str| id.split_once('/').map(|(seq, _)| seq.to_string());
+        let group = |id: &str| {
+            let seq = sequence(id);
+            self.label_groups.iter().position(|g| g.iter().any(|s| s == id || Some(s) == seq.as_ref()))
+        };
         group(centre) == group(neighbour)
     }
 }

@@ -194,6 +194,10 @@ mod tests {
         assert_eq!(cfg.preprocess.accumulate.label_groups, vec![vec!["00/000001".to_string()]]);
         assert!(!cfg.preprocess.accumulate.lends_labels("00/000000", "00/000001"));
         assert!(cfg.preprocess.accumulate.lends_labels("00/000000", "00/000002"), "scans in no group share");
+        // A whole validation sequence is one group: its scans share labels, and lend none to others.
+        let seq = RunConfig::parse(Path::new("s.toml"), "[split]\nval = [\"08\"]\n").unwrap();
+        assert!(seq.preprocess.accumulate.lends_labels("08/000001", "08/000002"));
+        assert!(!seq.preprocess.accumulate.lends_labels("08/000001", "07/000002"));
         // Written out and read back (a checkpoint's config), the group is not doubled.
         let back = RunConfig::parse(Path::new("y.toml"), &cfg.to_toml()).unwrap();
         assert_eq!(back.preprocess.hash(), cfg.preprocess.hash());

@@ -45,19 +45,26 @@ fn preprocess_then_train_writes_a_run_folder_and_resumes() {
         .replace("[split]\nval_every = 0", "[split]\nval_every = 0\ntrain = [\"00/000000\"]\nval = [\"00/000001\"]");
     assert!(text.contains("train = ["), "quick.toml's [split] changed");
     let named = dir.path().join("named.toml");
-    std::fs::write(&named, text).unwrap();
-    let o = gidseg(&[
-        "train",
-        "--config",
-        named.to_str().unwrap(),
-        "--cache",
-        cache.to_str().unwrap(),
-        "--out",
-        dir.path().join("named_run").to_str().unwrap(),
-    ]);
+    std::fs::write(&named, &text).unwrap();
+    // `gidseg train` with a config into a run folder of that name, on the cache.
+    let train_args = |config: &std::path::Path, run: &str| -> Vec<String> {
+        let (config, run) = (config.display(), dir.path().join(run));
+        let line = format!("train --config {config} --cache {} --out {}", cache.display(), run.display());
+        line.split(' ').map(String::from).collect()
+    };
+    let args_named = train_args(&named, "named_run");
+    let o = gidseg(&args_named.iter().map(String::as_str).collect::<Vec<_>>());
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{stderr}");
     assert!(stderr.contains("training on 1 entries") && stderr.contains("validating on 1"), "{stderr}");
+    // A sequence name in split.val names each of its scans: here every entry validates.
+    let whole = dir.path().join("whole.toml");
+    std::fs::write(&whole, text.replace("val = [\"00/000001\"]", "val = [\"00\"]")).unwrap();
+    let args_whole = train_args(&whole, "whole_run");
+    expect_clean_error(
+        &args_whole.iter().map(String::as_str).collect::<Vec<_>>(),
+        "every entry is in the validation split",
+    );
     // A cache made with other settings is refused.
     expect_clean_error(
         &["train", "--cache", cache.to_str().unwrap(), "--out", dir.path().join("other").to_str().unwrap()],

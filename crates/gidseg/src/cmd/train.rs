@@ -69,7 +69,11 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     let split = &cfg.split;
     for (i, e) in entries.into_iter().enumerate() {
         let unit = e.scan.name.split('#').next().unwrap_or(&e.scan.name).to_string();
-        let named = |names: &[String]| names.iter().any(|v| *v == unit || *v == e.scan.name);
+        // An entry is named by its unit (`00/000004`, a file stem), its own name (a tile), or its
+        // sequence (`08`: every scan of it).
+        let sequence = unit.split_once('/').map(|(seq, _)| seq);
+        let named =
+            |names: &[String]| names.iter().any(|v| *v == unit || *v == e.scan.name || Some(v.as_str()) == sequence);
         let is_val = if split.val.is_empty() {
             split.val_every > 0 && i % split.val_every == split.val_every - 1
         } else {
