@@ -98,10 +98,6 @@ pub struct AblationArgs {
     /// The label ratio of every variant.
     #[arg(long, default_value_t = 0.05)]
     pub ratio: f64,
-    /// Only these variants, by row number (1 = the file's first), comma-separated: a grid filled in
-    /// pieces, or more seeds of the rows validation chose (default: every variant).
-    #[arg(long, value_delimiter = ',')]
-    pub rows: Option<Vec<usize>>,
 }
 
 #[derive(clap::Args)]

@@ -91,7 +91,8 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     if split.val.is_empty() && cfg.preprocess.accumulate.window > 0 && val_set.iter().any(|e| e.scan.name.contains('/'))
     {
         eprintln!(
-            "warning: the validation scans chosen by split.val_every lend their sparse labels to the local maps of              the training scans beside them (accumulate.window = {}); list them in [split] val to keep them apart",
+            "warning: the validation scans chosen by split.val_every lend their sparse labels to the local maps of \
+             the training scans beside them (accumulate.window = {}); list them in [split] val to keep them apart",
             cfg.preprocess.accumulate.window
         );
     }
