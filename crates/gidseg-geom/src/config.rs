@@ -88,12 +88,7 @@ pub struct AccumulateConfig {
 impl AccumulateConfig {
     /// Whether scan `neighbour`'s sparse labels may join the local map of scan `centre`.
     pub fn lends_labels(&self, centre: &str, neighbour: &str) -> bool {
-        // A group names a scan (`00/000012`) or a whole sequence (`08`).
-        let sequence = |id: &str| id.split_once('/').map(|(seq, _)| seq.to_string());
-        let group = |id: &str| {
-            let seq = sequence(id);
-            self.label_groups.iter().position(|g| g.iter().any(|s| s == id || Some(s) == seq.as_ref()))
-        };
+        let group = |id: &str| self.label_groups.iter().position(|g| g.iter().any(|s| crate::units::names_unit(s, id)));
         group(centre) == group(neighbour)
     }
 }

@@ -10,6 +10,12 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// Whether `name` (of a `[split]` list or a label group) names the unit `id`: the unit itself
+/// (`00/000004`, a file stem) or, for a scan, its sequence (`08`: every scan of it).
+pub fn names_unit(name: &str, id: &str) -> bool {
+    name == id || id.split_once('/').is_some_and(|(seq, _)| seq == name)
+}
+
 /// The datasets `gidseg preprocess` reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

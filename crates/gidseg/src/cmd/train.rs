@@ -2,6 +2,7 @@
 
 use anyhow::{Context, Result, bail};
 use gidseg_geom::cache::{Entry, Manifest};
+use gidseg_geom::units;
 use gidseg_io::LabelSchema;
 use gidseg_model::run::RunConfig;
 use gidseg_model::train::{Progress, train};
@@ -69,11 +70,8 @@ pub fn load_cache(cache: &Path, cfg: &RunConfig) -> Result<(Vec<Entry>, Vec<Entr
     let split = &cfg.split;
     for (i, e) in entries.into_iter().enumerate() {
         let unit = e.scan.name.split('#').next().unwrap_or(&e.scan.name).to_string();
-        // An entry is named by its unit (`00/000004`, a file stem), its own name (a tile), or its
-        // sequence (`08`: every scan of it).
-        let sequence = unit.split_once('/').map(|(seq, _)| seq);
-        let named =
-            |names: &[String]| names.iter().any(|v| *v == unit || *v == e.scan.name || Some(v.as_str()) == sequence);
+        // An entry is named by its unit or sequence, or by its own name (a tile).
+        let named = |names: &[String]| names.iter().any(|v| units::names_unit(v, &unit) || *v == e.scan.name);
         let is_val = if split.val.is_empty() {
             split.val_every > 0 && i % split.val_every == split.val_every - 1
         } else {
@@ -199,6 +197,8 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
         )
         .expect("a valid template"),
     );
+    // A hidden bar (no terminal: a log, CI) prints nothing, but the epochs belong in the log.
+    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
     let summary = train(&setup, &train_scans, &val_scans, &stop, &mut |p| match p {
         Progress::Start { total_steps, done_steps } => {
             bar.set_length(total_steps);
@@ -211,14 +211,9 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
         Progress::Epoch { epoch, metrics, mean_loss } => {
             let val = metrics
                 .map_or(String::new(), |m| format!(", val mIoU {:.1} % OA {:.1} %", 100.0 * m.miou, 100.0 * m.oa));
-            let line = format!("epoch {epoch}: loss {mean_loss:.4}{val}");
-            // A hidden bar (no terminal: a log, CI) prints nothing, but the epochs belong in the log.
-            if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
+            say(format!("epoch {epoch}: loss {mean_loss:.4}{val}"));
         }
-        Progress::Pseudo { epoch, stats } => {
-            let line = format!("pseudo-labels after epoch {epoch}: {}", stats.describe());
-            if bar.is_hidden() { println!("{line}") } else { bar.println(line) }
-        }
+        Progress::Pseudo { epoch, stats } => say(format!("pseudo-labels after epoch {epoch}: {}", stats.describe())),
     });
     bar.finish_and_clear();
     let summary = summary?;
