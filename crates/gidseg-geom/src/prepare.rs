@@ -187,6 +187,8 @@ fn classes_and_sparse(
     let n = xyz.len();
     let sparse = match user_sparse_path(cfg, dataset, id) {
         _ if !annotate => vec![IGNORE; n],
+        // A scan nobody labelled (no file in `labels_dir`) has no annotation.
+        Some(p) if !p.exists() => vec![IGNORE; n],
         Some(p) => read_sparse_file(&p, n, schema)?,
         None if raw.is_some() => crate::prepare::sparse_annotation(&classes, xyz, cfg, id),
         None => vec![IGNORE; n],

@@ -87,14 +87,44 @@ pub(crate) enum UnitKind {
 
 /// The sparse label file a user made for a scan or file, in `labels_dir` (same layout).
 pub(crate) fn user_sparse_path(cfg: &Config, dataset: Dataset, id: &str) -> Option<PathBuf> {
-    let dir = cfg.sparse.labels_dir.as_ref()?;
-    Some(match dataset {
-        Dataset::SemanticKitti => {
-            let (seq, scan) = id.split_once('/').unwrap_or(("", id));
-            Sequence::new(dir, seq).label_path(scan)
-        }
+    Some(sparse_label_path(cfg.sparse.labels_dir.as_ref()?, dataset, id))
+}
+
+/// Fails where `cfg` names a `sparse.labels_dir` that holds the sparse file of none of `units`
+/// (a wrong folder or layout); a unit without its file is simply not annotated.
+pub fn check_sparse_files(cfg: &Config, dataset: Dataset, units: &[Unit]) -> Result<()> {
+    let Some(dir) = &cfg.sparse.labels_dir else { return Ok(()) };
+    if units.iter().any(|u| user_sparse_path(cfg, dataset, &u.id).is_some_and(|p| p.exists())) {
+        return Ok(());
+    }
+    let example = units.first().map(|u| sparse_label_path(dir, dataset, &u.id).display().to_string());
+    Err(Error::input(
+        dir,
+        format!(
+            "sparse.labels_dir holds no sparse label file of these {} units (the first would be {})",
+            units.len(),
+            example.unwrap_or_default()
+        ),
+    ))
+}
+
+/// Where the sparse `.label` file of unit `id` lies in a labels folder `dir` (the layout
+/// `sparse.labels_dir` reads): `DIR/sequences/SEQ/labels/SCAN.label` for a scan of a sequence,
+/// `DIR/ID.label` for anything else.
+pub fn sparse_label_path(dir: &Path, dataset: Dataset, id: &str) -> PathBuf {
+    match (dataset, id.split_once('/')) {
+        (Dataset::SemanticKitti, Some((seq, scan))) => Sequence::new(dir, seq).label_path(scan),
         _ => dir.join(format!("{id}.label")),
-    })
+    }
+}
+
+/// Where a unit's prediction goes under `out` (the layout `gidseg predict` writes): a scan's
+/// `OUT/sequences/SEQ/predictions/SCAN.EXT`, else `OUT/ID.EXT`.
+pub fn output_path(out: &Path, unit: &Unit, ext: &str) -> PathBuf {
+    match unit.sequence_scan() {
+        Some((seq, name)) => out.join("sequences").join(&seq.id).join("predictions").join(format!("{name}.{ext}")),
+        None => out.join(format!("{}.{ext}", unit.id)),
+    }
 }
 
 /// Fails with one clear message where `root` cannot hold `dataset`: missing, a file of another
@@ -175,7 +205,7 @@ pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg
                         sources.push(lp);
                     }
                     if let Some(sp) = user_sparse_path(cfg, dataset, &format!("{id}/{}", names[k])) {
-                        sources.push(sp);
+                        sources.extend(Some(sp).filter(|p| p.exists()));
                     }
                 }
                 if range.len() > 1 {
@@ -213,7 +243,7 @@ pub fn discover(dataset: Dataset, root: &Path, sequences: Option<&[String]>, cfg
             let mut sources = vec![path.clone()];
             sources.extend(labels.iter().cloned());
             if let Some(sp) = user_sparse_path(cfg, dataset, &stem) {
-                sources.push(sp);
+                sources.extend(Some(sp).filter(|p| p.exists()));
             }
             units.push(Unit { id: stem, sources, kind: UnitKind::File { path, labels } });
         }
@@ -235,6 +265,23 @@ impl Unit {
         match &self.kind {
             UnitKind::Scan { seq, names, t, .. } => Some((seq, names[*t].as_str())),
             _ => None,
+        }
+    }
+
+    /// A scan unit's sequence, the names of all its scans, and the unit's place among them.
+    pub fn sequence_window(&self) -> Option<(&Sequence, &[String], usize)> {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => Some((seq, names.as_slice(), *t)),
+            _ => None,
+        }
+    }
+
+    /// The file holding the unit's own (dense) labels where they are a file of their own: a scan's
+    /// `.label`, a Semantic3D `.labels`; `None` where there is none or they sit inside the cloud file.
+    pub fn label_path(&self) -> Option<PathBuf> {
+        match &self.kind {
+            UnitKind::Scan { seq, names, t, .. } => Some(seq.label_path(&names[*t])).filter(|p| p.exists()),
+            UnitKind::File { labels, .. } | UnitKind::LoneScan { labels, .. } => labels.clone(),
         }
     }
 }

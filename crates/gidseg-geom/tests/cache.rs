@@ -191,6 +191,43 @@ fn an_entry_reads_back_with_consistent_shapes_and_sparse_labels() {
 }
 
 #[test]
+fn a_scan_without_its_sparse_file_is_not_annotated_and_a_folder_without_any_is_an_error() {
+    // As `gidseg label` leaves it: a file for the one scan a person painted.
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out, mine) = (dir.path().join("data"), dir.path().join("cache"), dir.path().join("mine"));
+    write_dataset(&root);
+    let labels = scan(1).labels.unwrap();
+    let sparse: Vec<u32> = labels.iter().enumerate().map(|(i, &l)| if i % 20 == 0 { l } else { 0 }).collect();
+    kitti::write_label_file(&Sequence::new(&mine, "00").label_path("000001"), &sparse).unwrap();
+    let mut cfg = single();
+    cfg.sparse.labels_dir = Some(mine.clone());
+    let units = units::discover(Dataset::SemanticKitti, &root, None, &cfg).unwrap();
+    units::check_sparse_files(&cfg, Dataset::SemanticKitti, &units).unwrap();
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.failed.len()), (3, 0), "{:?}", s.failed);
+    let annotated = |name: &str| {
+        let e = Entry::read(&out.join(format!("00/{name}.safetensors"))).unwrap();
+        e.scan.targets.iter().filter(|&&t| t != gidseg_io::schema::IGNORE).count()
+    };
+    assert_eq!(annotated("000000"), 0);
+    assert!(annotated("000001") > 0);
+    // Painting scan 0 later makes its entry stale, and the rerun annotates it.
+    let labels0 = scan(0).labels.unwrap();
+    let sparse0: Vec<u32> = labels0.iter().enumerate().map(|(i, &l)| if i % 20 == 0 { l } else { 0 }).collect();
+    kitti::write_label_file(&Sequence::new(&mine, "00").label_path("000000"), &sparse0).unwrap();
+    let s = run(&root, &out, &cfg);
+    assert_eq!((s.done, s.failed.len()), (1, 0), "{:?}", s.failed);
+    assert!(annotated("000000") > 0);
+    // A folder holding none of the scans' files is a wrong folder or layout.
+    cfg.sparse.labels_dir = Some(dir.path().join("empty"));
+    let err = units::check_sparse_files(&cfg, Dataset::SemanticKitti, &units).unwrap_err().to_string();
+    assert!(
+        err.contains("holds no sparse label file") && err.contains("empty/sequences/00/labels/000000.label"),
+        "{err}"
+    );
+}
+
+#[test]
 fn own_sparse_labels_annotate_scans_that_have_no_labels_of_their_own() {
     let dir = tempfile::tempdir().unwrap();
     let (root, out, mine) = (dir.path().join("data"), dir.path().join("cache"), dir.path().join("mine"));

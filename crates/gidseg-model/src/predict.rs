@@ -183,6 +183,30 @@ impl Predictor {
         coverage: Coverage,
         seed: u64,
     ) -> Result<UnitPrediction, ModelError> {
+        Ok(self.predict_unit_inner(unit, dataset, coverage, seed, false)?.0)
+    }
+
+    /// [`Self::predict_unit`] with each point's margin: its class probability less the runner-up's
+    /// (of its nearest predicted voxel, or of its windows' weighted votes), 0 where it has none. A
+    /// low margin marks a point the network is unsure of.
+    pub fn predict_unit_with_margin(
+        &self,
+        unit: &Unit,
+        dataset: Dataset,
+        coverage: Coverage,
+        seed: u64,
+    ) -> Result<(UnitPrediction, Vec<f32>), ModelError> {
+        self.predict_unit_inner(unit, dataset, coverage, seed, true)
+    }
+
+    fn predict_unit_inner(
+        &self,
+        unit: &Unit,
+        dataset: Dataset,
+        coverage: Coverage,
+        seed: u64,
+        with_margin: bool,
+    ) -> Result<(UnitPrediction, Vec<f32>), ModelError> {
         let cfg = &self.config.preprocess;
         let t0 = Instant::now();
         let prepared = prepare_unit(unit, dataset, cfg, &self.schema, false, Tiling::Windows)?;
@@ -192,6 +216,7 @@ impl Predictor {
         }
         let mut times = StepTimes { preprocess_ms: ms(t0), ..Default::default() };
         let mut classes = vec![IGNORE; prepared.cloud.len()];
+        let mut margins = if with_margin { vec![0.0f32; prepared.cloud.len()] } else { Vec::new() };
         let (mut voxels, mut predicted_voxels, mut beyond_radius) = (0, 0, 0);
         let n_classes = self.net.classes;
         // Windows' weighted votes, `[points * classes]`, where the unit is cut into windows.
@@ -234,7 +259,15 @@ impl Predictor {
                 times.broadcast_ms += ms(t);
                 continue;
             }
-            let (vox, cls) = self.voxel_classes(&part.scan, coverage, &mut rng)?;
+            // With margins, the classes are the argmax of the same probabilities.
+            let (vox, cls, prob) = if with_margin {
+                let (vox, prob) = self.voxel_probabilities(&part.scan, coverage, &mut rng)?;
+                let cls = prob.chunks_exact(n_classes.max(1)).map(|p| argmax(p).0 as u16).collect();
+                (vox, cls, prob)
+            } else {
+                let (vox, cls) = self.voxel_classes(&part.scan, coverage, &mut rng)?;
+                (vox, cls, Vec::new())
+            };
             times.network_ms += ms(t);
             let t = Instant::now();
             voxels += part.scan.len();
@@ -252,18 +285,33 @@ impl Predictor {
                 let at = part.point_index.as_ref().map_or(j as usize, |pi| pi[j as usize] as usize);
                 classes[at] = l;
             }
+            if with_margin {
+                for (&j, &(v, d2)) in finite.iter().zip(&index.nearest(&queries)) {
+                    let at = part.point_index.as_ref().map_or(j as usize, |pi| pi[j as usize] as usize);
+                    if d2.is_finite() {
+                        margins[at] = margin(&prob[v as usize * n_classes..(v as usize + 1) * n_classes]);
+                    }
+                }
+            }
             times.broadcast_ms += ms(t);
         }
-        for (c, v) in classes.iter_mut().zip(votes.chunks_exact(n_classes.max(1))) {
+        for (i, (c, v)) in classes.iter_mut().zip(votes.chunks_exact(n_classes.max(1))).enumerate() {
             let (best, top) = argmax(v);
             if top > 0.0 {
                 *c = best as u16;
+                if with_margin {
+                    let sum: f32 = v.iter().sum();
+                    let p: Vec<f32> = v.iter().map(|x| x / sum).collect();
+                    margins[i] = margin(&p);
+                }
             }
         }
         beyond_radius += reach.iter().filter(|&&r| r == 1).count();
         let mut cloud = prepared.cloud;
         cloud.labels = None;
-        Ok(UnitPrediction { id: unit.id.clone(), cloud, classes, times, voxels, predicted_voxels, beyond_radius })
+        let prediction =
+            UnitPrediction { id: unit.id.clone(), cloud, classes, times, voxels, predicted_voxels, beyond_radius };
+        Ok((prediction, margins))
     }
 
     /// Raw label ids of predicted classes (through the schema's `learning_map_inv`); an unlabelled
@@ -271,6 +319,19 @@ impl Predictor {
     pub fn raw_labels(&self, classes: &[u16]) -> Vec<u32> {
         classes.iter().map(|&c| if c == IGNORE { 0 } else { self.schema.raw_of_class(c) }).collect()
     }
+}
+
+/// The top probability of `p` less the runner-up's.
+fn margin(p: &[f32]) -> f32 {
+    let (mut a, mut b) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+    for &x in p {
+        if x > a {
+            (a, b) = (x, a);
+        } else if x > b {
+            b = x;
+        }
+    }
+    if b.is_finite() { a - b } else { a.max(0.0) }
 }
 
 /// The rows of a sample in voxel order that hold each voxel first: a sample drawn with replacement

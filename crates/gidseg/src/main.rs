@@ -42,6 +42,9 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Label every point of scans or clouds with a trained checkpoint, in the input's own format.
     Predict(cmd::predict::PredictArgs),
+    /// Label scans in the browser: see them with ground truth and predictions, paint sparse labels
+    /// (saved where `sparse.labels_dir` reads them), find what the model is least sure of.
+    Label(cmd::label::LabelArgs),
     /// Evaluate predicted labels against ground truth: OA, mAcc, mIoU, per-class IoU, confusion matrix.
     Eval(cmd::eval::EvalArgs),
     /// Draw a scan or cloud: range view or bird's-eye view, coloured by ground truth, prediction and errors.
@@ -81,6 +84,7 @@ fn main() -> std::process::ExitCode {
         Command::Simulate(args) => cmd::simulate::run(args),
         Command::Train(args) => cmd::train::run(args),
         Command::Predict(args) => cmd::predict::run(args),
+        Command::Label(args) => cmd::label::run(args),
         Command::Eval(args) => cmd::eval::run(args),
         Command::Preprocess(args) => cmd::preprocess::run(args),
         Command::Render(args) => cmd::render::run(args),

@@ -5,6 +5,7 @@ pub mod demo;
 pub mod eval;
 pub mod experiment;
 pub mod info;
+pub mod label;
 pub mod plot;
 pub mod predict;
 pub mod preprocess;

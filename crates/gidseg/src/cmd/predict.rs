@@ -2,7 +2,7 @@
 //! own file convention.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::units::{Dataset, Unit, units_for_input};
+use gidseg_geom::units::{Dataset, Unit, output_path, units_for_input};
 use gidseg_io::LabelSchema;
 use gidseg_io::schema::IGNORE;
 use gidseg_model::predict::{Coverage, Predictor, StepTimes};
@@ -219,14 +219,6 @@ pub fn prediction_schema(pred: &Path) -> Option<(String, PathBuf)> {
         let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).ok()?).ok()?;
         Some((json.get("schema")?.as_str()?.to_string(), report))
     })
-}
-
-/// Where a unit's prediction goes under `out`.
-pub fn output_path(out: &Path, unit: &Unit, ext: &str) -> PathBuf {
-    match unit.sequence_scan() {
-        Some((seq, name)) => out.join("sequences").join(&seq.id).join("predictions").join(format!("{name}.{ext}")),
-        None => out.join(format!("{}.{ext}", unit.id)),
-    }
 }
 
 fn mtime(p: &Path) -> Option<SystemTime> {

@@ -74,6 +74,7 @@ pub fn run(args: PreprocessArgs) -> Result<()> {
     };
     let dataset: Dataset = args.dataset.into();
     let units = units::discover(dataset, &args.root, args.sequences.as_deref(), &cfg)?;
+    units::check_sparse_files(&cfg, dataset, &units)?;
     if units.is_empty() {
         bail!("{}: no {} data found", args.root.display(), dataset.name());
     }
