@@ -42,8 +42,8 @@ fn browser_or_skip() -> Option<PathBuf> {
 const W: u32 = 1280;
 const H: u32 = 800;
 
-async fn launch(exe: &Path) -> (Browser, tokio::task::JoinHandle<()>) {
-    let profile = tempfile::tempdir().unwrap().keep();
+/// Starts the browser with a fresh profile in `profile` (kept by the caller until the browser closes).
+async fn launch(exe: &Path, profile: &Path) -> (Browser, tokio::task::JoinHandle<()>) {
     let config = BrowserConfig::builder()
         .chrome_executable(exe)
         .new_headless_mode()
@@ -150,7 +150,8 @@ async fn the_page_draws_a_real_scan_and_a_stroke_saves_exactly_the_brushed_point
     };
     let dir = tempfile::tempdir().unwrap();
     let server = start(&scan, dir.path(), 4, None);
-    let (mut browser, events) = launch(&exe).await;
+    let profile = tempfile::tempdir().unwrap();
+    let (mut browser, events) = launch(&exe, profile.path()).await;
     let t = Instant::now();
     let page = browser.new_page(server.url()).await.unwrap();
     wait_for(&page, "!!(window.gidseg && window.gidseg.ready)", "the scan loads").await;
@@ -225,7 +226,8 @@ async fn one_stroke_on_a_window_of_scans_labels_each_scan_in_its_own_file() {
     let (Some(root), Some(exe)) = (shared("semantickitti-rangeview"), browser_or_skip()) else { return };
     let dir = tempfile::tempdir().unwrap();
     let server = start(&root, dir.path(), 4, None);
-    let (mut browser, events) = launch(&exe).await;
+    let profile = tempfile::tempdir().unwrap();
+    let (mut browser, events) = launch(&exe, profile.path()).await;
     let page = browser.new_page(server.url()).await.unwrap();
     wait_for(&page, "!!(window.gidseg && window.gidseg.ready)", "the first scan loads").await;
     // Scan 5 with two scans each side, seen from above.
