@@ -287,7 +287,7 @@ impl Unit {
 }
 
 /// `DIR/sequences/NN/velodyne` -> (DIR, NN): the scan folder of a SemanticKITTI layout.
-fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
+pub fn kitti_layout(dir: &Path) -> Option<(PathBuf, String)> {
     let seq_dir = dir.parent()?;
     let sequences = seq_dir.parent()?;
     let seq = seq_dir.file_name()?.to_string_lossy().into_owned();

@@ -4,7 +4,7 @@
 
 use gidseg_geom::accumulate::{accumulate_scans, window};
 use gidseg_geom::config::Config;
-use gidseg_geom::units::{Dataset, Unit, output_path, sparse_label_path, units_for_input};
+use gidseg_geom::units::{Dataset, Unit, kitti_layout, output_path, sparse_label_path, units_for_input};
 use gidseg_io::schema::IGNORE;
 use gidseg_io::{LabelSchema, PointCloud, Transform, semantic_id};
 use serde::Serialize;
@@ -160,10 +160,12 @@ impl Session {
     pub fn open(opts: Options, scorer: Option<Box<dyn Scorer>>) -> Result<Session, String> {
         let input = &opts.input;
         // One scan of a sequence opens its whole sequence (a window reaches its neighbours).
-        let (units, start_id) = match single_scan_of_sequence(input) {
-            Some((root, seq, stem)) => {
+        let layout = input.is_file().then(|| input.parent().and_then(kitti_layout)).flatten();
+        let (units, start_id) = match layout {
+            Some((root, seq)) => {
                 let units = units_for_input(&root, Some(std::slice::from_ref(&seq)), &opts.config)
                     .map_err(|e| e.to_string())?;
+                let stem = input.file_stem().unwrap_or_default().to_string_lossy();
                 (units, Some(format!("{seq}/{stem}")))
             }
             None => (units_for_input(input, opts.sequences.as_deref(), &opts.config).map_err(|e| e.to_string())?, None),
@@ -302,9 +304,18 @@ impl Session {
         Ok(Painted { raw, locked })
     }
 
+    /// Scan `i`'s point count: its painted labels' where they are loaded, else its file's.
+    fn point_count(&self, i: usize) -> Result<usize, Failure> {
+        let loaded = self.painted.lock().ok().and_then(|all| all.get(&i).map(|p| p.raw.len()));
+        match loaded {
+            Some(n) => Ok(n),
+            None => Ok(self.read_scan(i)?.len()),
+        }
+    }
+
     /// Scan `i`'s painted labels (raw ids, one a point).
     pub fn labels(&self, i: usize) -> Result<Vec<u32>, Failure> {
-        let n = self.read_scan(i)?.len();
+        let n = self.point_count(i)?;
         self.with_painted(i, n, |p| p.raw.clone())
     }
 
@@ -312,7 +323,7 @@ impl Session {
     /// checking their count and ids. Returns the file written and how many points are labelled.
     pub fn save_labels(&self, i: usize, raw: Vec<u32>) -> Result<(PathBuf, usize), Failure> {
         let (dataset, unit) = self.unit(i)?;
-        let n = self.read_scan(i)?.len();
+        let n = self.point_count(i)?;
         if raw.len() != n {
             return Err(Failure::BadRequest(format!("scan {}: {} labels sent for its {n} points", unit.id, raw.len())));
         }
@@ -540,23 +551,6 @@ impl Session {
         }
         Ok(out.finish())
     }
-}
-
-/// `ROOT/sequences/SEQ/velodyne/STEM.bin` -> (ROOT, SEQ, STEM).
-fn single_scan_of_sequence(path: &Path) -> Option<(PathBuf, String, String)> {
-    if !path.is_file() {
-        return None;
-    }
-    let velodyne = path.parent()?;
-    let seq = velodyne.parent()?;
-    let sequences = seq.parent()?;
-    (velodyne.file_name()? == "velodyne" && sequences.file_name()? == "sequences").then(|| {
-        (
-            sequences.parent().unwrap_or(Path::new("")).to_path_buf(),
-            seq.file_name().unwrap_or_default().to_string_lossy().into_owned(),
-            path.file_stem().unwrap_or_default().to_string_lossy().into_owned(),
-        )
-    })
 }
 
 /// Whether two paths name the same existing file.
