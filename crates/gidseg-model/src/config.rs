@@ -183,6 +183,10 @@ pub struct ModelConfig {
     #[serde(skip)]
     pub pim_k: usize,
     pub pim_gamma: GammaMode,
+    /// Zero the PIM's kernels of every dense neighbour that is not valid (farther than R, or a
+    /// repeat filling a row with fewer than K within R; the cache's `nbr_valid`). Off in the paper,
+    /// whose reference code feeds the padded rows as they are.
+    pub pim_mask: bool,
     /// Recons MLPs after F_HGD (paper: 576 -> 256 -> 128).
     pub recons: Vec<usize>,
     /// Hidden widths of the Seg MLPs (paper: 128 -> 64 -> 32 -> 16 -> C_out).
@@ -264,6 +268,7 @@ impl Default for ModelConfig {
             pim_j: 4,
             pim_k: 16,
             pim_gamma: GammaMode::Fixed,
+            pim_mask: false,
             recons: vec![256, 128],
             seg: vec![64, 32, 16],
             discriminator: true,

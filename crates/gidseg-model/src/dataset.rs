@@ -92,6 +92,7 @@ pub fn gather_sample(
         scan.features.push_row(&cfg.features, i, &mut rows.points);
         let w = scan.pim_dim();
         let (pim, dist2) = (&scan.pim[i * w..(i + 1) * w], &scan.dist2[i * scan.k..(i + 1) * scan.k]);
+        let (p0, d0) = (rows.pim.len(), rows.dist2.len());
         if scale == 1.0 {
             rows.pim.extend_from_slice(pim);
             rows.dist2.extend_from_slice(dist2);
@@ -101,10 +102,27 @@ pub fn gather_sample(
             rows.pim.extend(pim.iter().map(|f| f.powf(s2)));
             rows.dist2.extend(dist2.iter().map(|d| d * s2));
         }
+        if cfg.pim_mask && scan.k > 0 {
+            mask_invalid(&scan.nbr_valid[i * scan.k..(i + 1) * scan.k], &mut rows.pim[p0..], &mut rows.dist2[d0..]);
+        }
         rows.targets.push(scan.targets[i]);
         rows.labels.push(scan.labels[i]);
     }
     rows
+}
+
+/// Distance given to a masked neighbour in the learned-gamma path: exp(-gamma d^2) is 0 for any
+/// gamma the PIM learns, and so is its gradient (an infinity would make it 0 * inf).
+const MASKED_D2: f32 = 1e4;
+
+/// One row's PIM with the invalid neighbours (`valid[k]` false) masked: their kernels (kernel-major,
+/// `pim[j * K + k]`) zeroed and their distances set to [`MASKED_D2`].
+fn mask_invalid(valid: &[bool], pim: &mut [f32], dist2: &mut [f32]) {
+    let k = valid.len();
+    for (kk, _) in valid.iter().enumerate().filter(|(_, v)| !**v) {
+        dist2[kk] = MASKED_D2;
+        pim.iter_mut().skip(kk).step_by(k).for_each(|f| *f = 0.0);
+    }
 }
 
 /// Whether `scan` carries every feature the network reads; the error names the first it lacks.
@@ -171,6 +189,38 @@ mod tests {
         assert!(rows.pim.iter().all(|f| (f.ln() / 0.5f32.ln() - s2).abs() < 1e-4), "{:?}", rows.pim);
         assert_eq!(rows.targets, vec![0, IGNORE]);
         assert_eq!(p[3], 0.1);
+    }
+
+    #[test]
+    fn the_pim_mask_zeroes_the_kernels_of_invalid_neighbours_only() {
+        // Two kernels over three neighbours; the second neighbour of voxel 0 and the third of
+        // voxel 1 are invalid.
+        let scan = ScanData {
+            xyz: vec![[0.0; 3], [1.0, 0.0, 0.0]],
+            intensity: vec![0.1, 0.2],
+            pim: (1..=12).map(|v| v as f32 / 16.0).collect(),
+            dist2: vec![0.01, 0.2, 0.03, 0.04, 0.05, 0.6],
+            nbr_valid: vec![true, false, true, true, true, false],
+            j: 2,
+            k: 3,
+            labels: vec![0, 1],
+            targets: vec![0, 1],
+            ..Default::default()
+        };
+        let plain = ModelConfig { xyz_scale: 1.0, ..Default::default() };
+        let masked = ModelConfig { pim_mask: true, ..plain.clone() };
+        let a = gather_sample(&scan, &[0, 1], &plain, None);
+        let b = gather_sample(&scan, &[0, 1], &masked, None);
+        assert_eq!(a.pim, scan.pim);
+        let want: Vec<f32> = scan
+            .pim
+            .iter()
+            .enumerate()
+            .map(|(f, &v)| if scan.nbr_valid[(f / 6) * 3 + f % 3] { v } else { 0.0 })
+            .collect();
+        assert_eq!(b.pim, want);
+        assert_eq!(b.dist2, vec![0.01, MASKED_D2, 0.03, 0.04, 0.05, MASKED_D2]);
+        assert_eq!(b.pim.iter().filter(|&&v| v == 0.0).count(), 4);
     }
 
     #[test]
