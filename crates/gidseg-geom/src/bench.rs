@@ -97,6 +97,27 @@ pub struct BenchReport {
     pub sizes: RunSizes,
 }
 
+pub use crate::simd::widest_copy;
+
+/// This machine's CPU as benchmarks name it: the model name and, on x86, family and model (the
+/// model name alone does not tell AMD's Zen generations or Intel's server parts apart), e.g.
+/// "Intel(R) Xeon(R) Processor (family 6 model 167)". From /proc/cpuinfo; "unknown CPU" elsewhere.
+pub fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let name = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    match (field("cpu family"), field("model")) {
+        (Some(f), Some(m)) if info.contains("model name") => format!("{name} (family {f} model {m})"),
+        _ if info.is_empty() => "unknown CPU".to_string(),
+        _ => name,
+    }
+}
+
 pub fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     let n = v.len();
@@ -130,4 +151,19 @@ pub fn bench(cloud: &PointCloud, cfg: &Config, runs: usize) -> Result<BenchRepor
         min_total_ms,
         sizes,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_cpu_is_named_with_its_family_and_model_on_x86_linux() {
+        let cpu = super::cpu_description();
+        assert!(!cpu.is_empty());
+        if cfg!(all(target_os = "linux", target_arch = "x86_64")) {
+            let info = std::fs::read_to_string("/proc/cpuinfo").unwrap();
+            let name = info.lines().find(|l| l.starts_with("model name")).unwrap().split_once(':').unwrap().1.trim();
+            assert!(cpu.starts_with(name) && cpu.contains(" (family ") && cpu.contains(" model "), "{cpu}");
+        }
+        assert!(["avx512", "avx2", "baseline"].contains(&super::widest_copy()));
+    }
 }

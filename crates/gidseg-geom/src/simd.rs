@@ -59,6 +59,21 @@ pub(crate) fn avx2() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("popcnt")
 }
 
+/// The copy of the `widest!` kernels this CPU runs: "avx512", "avx2" or "baseline" (benchmarks
+/// print it beside their figures).
+pub fn widest_copy() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return "avx512";
+        }
+        if avx2() {
+            return "avx2";
+        }
+    }
+    "baseline"
+}
+
 /// For each AVX2 comparison mask of eight lanes, the permutation that packs the kept lanes to the
 /// front, in order (the rest of the lanes follow as 0s and are overwritten by the next store): the
 /// stand-in for AVX-512's compressing store, which AVX2 lacks.

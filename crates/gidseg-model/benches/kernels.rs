@@ -1,7 +1,7 @@
 //! Criterion benchmarks of the network's hot kernels at the paper's size (N_v = 4096).
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use gidseg_model::knn_graph::{knn_graph, knn_graph_gemm};
+use gidseg_model::knn_graph::{KnnKernel, knn_graph, knn_graph_with};
 use rand::{Rng, SeedableRng};
 
 fn features(n: usize, c: usize) -> Vec<f32> {
@@ -16,8 +16,17 @@ fn bench_knn(c: &mut Criterion) {
     g.sample_size(10);
     for (layer, (ch, x)) in inputs.iter().enumerate() {
         g.bench_function(format!("layer{layer}_n4096_c{ch}_m20"), |b| b.iter(|| knn_graph(x, 1, n, *ch, 20)));
-        // The sgemm-then-scan path, the one CPUs without AVX-512 run: the fused kernel's baseline.
-        g.bench_function(format!("gemm_layer{layer}_n4096_c{ch}_m20"), |b| b.iter(|| knn_graph_gemm(x, 1, n, *ch, 20)));
+    }
+    // Every kernel this CPU runs on the same four graphs (the first, three features, by the
+    // kernel too rather than the spatial path), so that their ratios come from one sitting.
+    for k in KnnKernel::ALL.into_iter().filter(|k| k.supported()) {
+        g.bench_function(format!("four_layers_{}_n4096_m20", k.name()), |b| {
+            b.iter(|| {
+                for (ch, x) in &inputs {
+                    std::hint::black_box(knn_graph_with(k, x, 1, n, *ch, 20, None));
+                }
+            })
+        });
     }
     g.bench_function("four_layers_n4096_m20", |b| {
         b.iter(|| {

@@ -25,6 +25,9 @@ pub struct NetBench {
     pub knn_ms: f64,
     /// Peak resident set size of the process over the measured runs, MiB (Linux; 0 elsewhere).
     pub peak_rss_mb: f64,
+    /// The CPU ([`gidseg_geom::bench::cpu_description`]) and the kNN kernel the graphs took.
+    pub cpu: String,
+    pub knn_kernel: String,
 }
 
 /// Peak RSS in MiB from /proc (VmHWM); 0 where unavailable.
@@ -97,5 +100,7 @@ pub fn bench_network(
         min_ms,
         knn_ms: gidseg_geom::bench::median(&mut knn),
         peak_rss_mb: peak_rss_mb(),
+        cpu: gidseg_geom::bench::cpu_description(),
+        knn_kernel: crate::knn_graph::KnnKernel::active().name().to_string(),
     })
 }

@@ -175,6 +175,15 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     for step in ["preprocess", "network", "broadcast"] {
         assert!(bench["steps"][step].as_f64().is_some(), "{step}");
     }
+    // The figure names its machine: the CPU and the kernels this run took.
+    let machine = &bench["machine"];
+    assert!(machine["cpu"].as_str().is_some_and(|c| !c.is_empty()), "{machine}");
+    assert!(["avx512", "avx2", "baseline"].contains(&machine["geometry_kernels"].as_str().unwrap()), "{machine}");
+    let kernel = machine["knn_kernel"].as_str().unwrap();
+    assert_eq!(
+        gidseg_model::knn_graph::KnnKernel::from_name(kernel),
+        Some(gidseg_model::knn_graph::KnnKernel::detect())
+    );
 
     // Bad input: a missing input, a corrupt checkpoint.
     expect_clean_error(

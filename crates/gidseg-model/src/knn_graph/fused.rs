@@ -1,10 +1,13 @@
-//! The fused kNN kernel for AVX-512 CPUs: Gram tiles computed in registers and tested against the
-//! running thresholds before anything is stored.
+//! The fused kNN kernel: Gram tiles computed in registers and tested against the running
+//! thresholds before anything is stored, in three builds of the same tile ([`Isa`]): AVX-512
+//! (one 6 x 48 tile in 18 zmm accumulators), AVX2 + FMA (the tile as three 6 x 16 passes in 12 ymm
+//! accumulators, for the 16 registers of AVX2) and a portable one (6 x 8 passes in plain Rust that
+//! the compiler vectorises for the target's baseline: SSE2 on x86-64, NEON on aarch64).
 //!
 //! Why: the sgemm-then-scan path repacks the whole feature matrix for every row block and writes
 //! and rereads every Gram value. Here the columns are packed once per graph into panels of 48, a
-//! 6 x 48 tile of dot products lives in 18 vector registers, and only the few values that can
-//! enter a row's m nearest leave them. Two schedules:
+//! 6 x 48 tile of dot products stays in registers, and only the few values that can enter a row's
+//! m nearest leave them. Two schedules:
 //! - without a seed graph, [`element_rows`]: each block of 48 rows against every panel, its own
 //!   (near in voxel order, so it tightens the thresholds) first; one selection a row.
 //! - with one (the previous layer's graph, whose neighbours give near-final thresholds from the
@@ -15,7 +18,8 @@
 //!   loose thresholds the split selections keep too many candidates, hence the first schedule.
 //!
 //! Both exact: every selection keeps all its candidates that can be among the row's m nearest
-//! (see [`TopM`]), so the graph does not depend on the schedule, the seed or the worker count.
+//! (see [`TopM`]), so the graph does not depend on the schedule, the seed, the worker count or the
+//! build (up to the f32 rounding of near-ties: the portable build does not fuse its multiply-adds).
 
 use super::{TopM, row_norms};
 use rayon::prelude::*;
@@ -26,15 +30,26 @@ const TILE_ROWS: usize = 6;
 /// Columns of a packed panel, and rows of a block (so that blocks and panels pair up).
 const PANEL: usize = 48;
 
-/// Whether this CPU runs the fused kernel.
-pub(super) fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+/// The instruction set a build of the tile kernel uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Isa {
+    Avx512,
+    Avx2,
+    Portable,
+}
+
+impl Isa {
+    /// Whether this CPU runs this build.
+    pub(super) fn supported(self) -> bool {
+        match self {
+            Isa::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+            #[cfg(not(target_arch = "x86_64"))]
+            Isa::Avx512 | Isa::Avx2 => false,
+        }
     }
 }
 
@@ -101,13 +116,13 @@ fn selections(thresholds: impl Iterator<Item = f32>, m: usize, cap: usize) -> Ve
 
 /// The graph of one batch element (`x`: `[n, c]`) into `out` (`[n, m]`, indices plus `offset`),
 /// each row block against every panel.
-pub(super) fn element_rows(x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32]) {
-    assert!(available(), "the fused kNN kernel needs AVX-512F");
+pub(super) fn element_rows(isa: Isa, x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32]) {
+    assert!(isa.supported(), "this CPU cannot run the {isa:?} kNN kernel");
     let norms = row_norms(x, c);
     let (packed, pnorms) = pack(x, &norms, n, c);
     let blocks = n.div_ceil(PANEL);
     out.par_chunks_mut(PANEL * m).enumerate().for_each_init(
-        || (Scratch::new(c), selections(std::iter::repeat_n(f32::INFINITY, PANEL), m, 4 * m + PANEL)),
+        || (Scratch::new(c, isa), selections(std::iter::repeat_n(f32::INFINITY, PANEL), m, 4 * m + PANEL)),
         |(scratch, tops), (block, o)| {
             let r0 = block * PANEL;
             let tops = &mut tops[..o.len() / m];
@@ -132,8 +147,18 @@ pub(super) fn element_rows(x: &[f32], n: usize, c: usize, m: usize, offset: u32,
 /// The graph of one batch element (`x`: `[n, c]`) into `out` (`[n, m]`, indices plus `offset`)
 /// over the tiles on and above the diagonal, thresholds started from `seed` (`[n, m]`, indices
 /// plus `offset`, checked by the caller).
-pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset: u32, out: &mut [u32], seed: &[u32]) {
-    assert!(available(), "the fused kNN kernel needs AVX-512F");
+#[allow(clippy::too_many_arguments)]
+pub(super) fn element_symmetric(
+    isa: Isa,
+    x: &[f32],
+    n: usize,
+    c: usize,
+    m: usize,
+    offset: u32,
+    out: &mut [u32],
+    seed: &[u32],
+) {
+    assert!(isa.supported(), "this CPU cannot run the {isa:?} kNN kernel");
     let norms = row_norms(x, c);
     let (packed, pnorms) = pack(x, &norms, n, c);
     let blocks = n.div_ceil(PANEL);
@@ -143,7 +168,7 @@ pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset:
     // every row a threshold close to its final one before the long stretch.
     let mut diag = selections(seeds.into_iter(), m, 2 * m);
     diag.par_chunks_mut(PANEL).enumerate().for_each_init(
-        || Scratch::new(c),
+        || Scratch::new(c, isa),
         |scratch, (block, tops)| {
             scratch.load_block(x, &norms, n, c, block);
             scratch.tiles(&packed, &pnorms, n, c, block, block, tops, None);
@@ -160,7 +185,7 @@ pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset:
             // A worker's selection of a row mostly holds a few candidates: buffers that grow on
             // demand keep the n selections a worker holds from costing n full buffers.
             let mut tops = selections(diag.iter().map(|d| d.thr), m, 0);
-            let mut scratch = Scratch::new(c);
+            let mut scratch = Scratch::new(c, isa);
             // Block I holds blocks - I - 1 tiles; interleaving gives the workers nearly equal shares.
             for block in (w..blocks).step_by(workers) {
                 scratch.load_block(x, &norms, n, c, block);
@@ -184,6 +209,7 @@ pub(super) fn element_symmetric(x: &[f32], n: usize, c: usize, m: usize, offset:
 
 /// A block's rows (features padded to whole tiles, norms) and the tile outputs.
 struct Scratch {
+    isa: Isa,
     xr: Vec<f32>,
     rn: [f32; PANEL],
     rows: usize,
@@ -192,8 +218,9 @@ struct Scratch {
 }
 
 impl Scratch {
-    fn new(c: usize) -> Self {
+    fn new(c: usize, isa: Isa) -> Self {
         Scratch {
+            isa,
             xr: vec![0f32; PANEL * c],
             rn: [f32::INFINITY; PANEL],
             rows: 0,
@@ -252,7 +279,7 @@ impl Scratch {
                 row_thr,
                 col_thr: col_tops.is_some().then_some(&col_thr),
             };
-            let (row_masks, col_masks) = tile_masks(&operands, &mut self.row_vals, &mut self.col_vals);
+            let (row_masks, col_masks) = tile_masks(self.isa, &operands, &mut self.row_vals, &mut self.col_vals);
             for (i, &mask) in row_masks.iter().enumerate().take(rows - base) {
                 if mask != 0 {
                     let top = &mut row_tops[base + i];
@@ -312,23 +339,149 @@ struct Tile<'a> {
 /// and, off the diagonal, `col_vals[i][t] = |x_i|^2 - 2 g` (column t's distance to row i), bit t
 /// of `col_masks[i]` set where it is at most `col_thr[t]`. Values are stored only under a set bit's row.
 fn tile_masks(
+    isa: Isa,
     tile: &Tile,
     row_vals: &mut [[f32; PANEL]; TILE_ROWS],
     col_vals: &mut [[f32; PANEL]; TILE_ROWS],
 ) -> ([u64; TILE_ROWS], [u64; TILE_ROWS]) {
     let c = tile.c;
     assert!(tile.xr.len() >= TILE_ROWS * c && tile.panel.len() >= c * PANEL, "tile operands too short");
-    #[cfg(target_arch = "x86_64")]
-    {
-        // SAFETY: only reached through `element_rows` and `element_symmetric`, which assert
-        // `available()` (AVX-512F); the operand lengths were asserted above.
-        unsafe { tile_masks_avx512(tile, row_vals, col_vals) }
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: `element_rows` and `element_symmetric`, the only ways here, assert that the CPU
+        // supports `isa`; the operand lengths were asserted above.
+        Isa::Avx512 => unsafe { tile_masks_avx512(tile, row_vals, col_vals) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above (AVX2 and FMA detected).
+        Isa::Avx2 => unsafe { tile_masks_avx2(tile, row_vals, col_vals) },
+        #[cfg(not(target_arch = "x86_64"))]
+        Isa::Avx512 | Isa::Avx2 => unreachable!("x86-64 kernels on another architecture"),
+        Isa::Portable => tile_masks_portable(tile, row_vals, col_vals),
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (row_vals, col_vals);
-        unreachable!("the fused kernel is x86-64 only")
+}
+
+/// The portable tile: six rows against eight columns at a time in fixed-size arrays (12 SSE or
+/// 6 NEON accumulators), which the compiler vectorises without any target feature.
+fn tile_masks_portable(
+    tile: &Tile,
+    row_vals: &mut [[f32; PANEL]; TILE_ROWS],
+    col_vals: &mut [[f32; PANEL]; TILE_ROWS],
+) -> ([u64; TILE_ROWS], [u64; TILE_ROWS]) {
+    const G: usize = 8;
+    let Tile { xr, c, panel, col_norms, row_norms, row_thr, col_thr } = *tile;
+    let (mut row_masks, mut col_masks) = ([0u64; TILE_ROWS], [0u64; TILE_ROWS]);
+    for g in (0..PANEL).step_by(G) {
+        let mut acc = [[0f32; G]; TILE_ROWS];
+        for k in 0..c {
+            let b: &[f32; G] = panel[k * PANEL + g..k * PANEL + g + G].try_into().expect("panel group");
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                let a = xr[i * c + k];
+                for t in 0..G {
+                    acc_i[t] += a * b[t];
+                }
+            }
+        }
+        let cn: &[f32; G] = col_norms[g..g + G].try_into().expect("norm group");
+        for (i, acc_i) in acc.iter().enumerate() {
+            let mut v = [0f32; G];
+            let mut mask = 0u64;
+            for t in 0..G {
+                v[t] = cn[t] - 2.0 * acc_i[t];
+                mask |= ((v[t] <= row_thr[i]) as u64) << t;
+            }
+            if mask != 0 {
+                row_vals[i][g..g + G].copy_from_slice(&v);
+                row_masks[i] |= mask << g;
+            }
+        }
+        let Some(col_thr) = col_thr else { continue };
+        for (i, acc_i) in acc.iter().enumerate() {
+            let mut v = [0f32; G];
+            let mut mask = 0u64;
+            for t in 0..G {
+                v[t] = row_norms[i] - 2.0 * acc_i[t];
+                mask |= ((v[t] <= col_thr[g + t]) as u64) << t;
+            }
+            if mask != 0 {
+                col_vals[i][g..g + G].copy_from_slice(&v);
+                col_masks[i] |= mask << g;
+            }
+        }
     }
+    (row_masks, col_masks)
+}
+
+/// The AVX2 tile: the 6 x 48 tile as three passes of 6 x 16 (12 ymm accumulators, two panel
+/// loads and six broadcasts per feature), each tested and stored before the next.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tile_masks_avx2(
+    tile: &Tile,
+    row_vals: &mut [[f32; PANEL]; TILE_ROWS],
+    col_vals: &mut [[f32; PANEL]; TILE_ROWS],
+) -> ([u64; TILE_ROWS], [u64; TILE_ROWS]) {
+    use std::arch::x86_64::*;
+    const G: usize = 16;
+    let Tile { xr, c, panel, col_norms, row_norms, row_thr, col_thr } = *tile;
+    let (xp, pp) = (xr.as_ptr(), panel.as_ptr());
+    let minus_two = _mm256_set1_ps(-2.0);
+    // SAFETY (all loads and stores below): g + 16 <= PANEL, the length of every [f32; PANEL]
+    // and of each of the c rows of the panel; i * c + k < TILE_ROWS * c <= xr.len() (asserted by
+    // the caller).
+    let load2 = |p: *const f32| unsafe { [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))] };
+    let (mut row_masks, mut col_masks) = ([0u64; TILE_ROWS], [0u64; TILE_ROWS]);
+    let mask2 = |a: __m256, b: __m256, ta: __m256, tb: __m256| -> u64 {
+        let lo = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(a, ta)) as u32 as u64;
+        let hi = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(b, tb)) as u32 as u64;
+        lo | hi << 8
+    };
+    for g in (0..PANEL).step_by(G) {
+        let mut acc = [[_mm256_setzero_ps(); 2]; TILE_ROWS];
+        for k in 0..c {
+            // SAFETY: see above.
+            let b = load2(unsafe { pp.add(k * PANEL + g) });
+            for (i, acc_i) in acc.iter_mut().enumerate() {
+                // SAFETY: see above.
+                let a = _mm256_set1_ps(unsafe { *xp.add(i * c + k) });
+                acc_i[0] = _mm256_fmadd_ps(a, b[0], acc_i[0]);
+                acc_i[1] = _mm256_fmadd_ps(a, b[1], acc_i[1]);
+            }
+        }
+        // SAFETY: see above.
+        let nv = load2(unsafe { col_norms.as_ptr().add(g) });
+        for i in 0..TILE_ROWS {
+            let t = _mm256_set1_ps(row_thr[i]);
+            let v0 = _mm256_fmadd_ps(acc[i][0], minus_two, nv[0]);
+            let v1 = _mm256_fmadd_ps(acc[i][1], minus_two, nv[1]);
+            let mask = mask2(v0, v1, t, t);
+            if mask != 0 {
+                // SAFETY: see above.
+                unsafe {
+                    _mm256_storeu_ps(row_vals[i].as_mut_ptr().add(g), v0);
+                    _mm256_storeu_ps(row_vals[i].as_mut_ptr().add(g + 8), v1);
+                }
+                row_masks[i] |= mask << g;
+            }
+        }
+        let Some(col_thr) = col_thr else { continue };
+        // SAFETY: see above.
+        let ct = load2(unsafe { col_thr.as_ptr().add(g) });
+        for i in 0..TILE_ROWS {
+            let ni = _mm256_set1_ps(row_norms[i]);
+            let v0 = _mm256_fmadd_ps(acc[i][0], minus_two, ni);
+            let v1 = _mm256_fmadd_ps(acc[i][1], minus_two, ni);
+            let mask = mask2(v0, v1, ct[0], ct[1]);
+            if mask != 0 {
+                // SAFETY: see above.
+                unsafe {
+                    _mm256_storeu_ps(col_vals[i].as_mut_ptr().add(g), v0);
+                    _mm256_storeu_ps(col_vals[i].as_mut_ptr().add(g + 8), v1);
+                }
+                col_masks[i] |= mask << g;
+            }
+        }
+    }
+    (row_masks, col_masks)
 }
 
 #[cfg(target_arch = "x86_64")]

@@ -3,9 +3,10 @@
 //! For each of the `n` points of a batch element, the `m` nearest points (itself included, as in
 //! DGCNN) by squared Euclidean distance of their `c`-dimensional features, ranked by
 //! `|x_j|^2 - 2 <x_i, x_j>` (the constant `|x_i|^2` does not change the order). The n x n matrix
-//! never exists whole. Where the CPU has AVX-512, [`fused`] computes register tiles of the Gram
-//! matrix and tests them against each row's running threshold before they leave the registers;
-//! elsewhere, row blocks of the Gram matrix come from one sgemm each and are scanned after it.
+//! never exists whole. [`fused`] computes register tiles of the Gram matrix and tests them against
+//! each row's running threshold before they leave the registers, with AVX-512, AVX2 + FMA or
+//! portable code ([`KnnKernel`]: the best the CPU runs, or `GIDSEG_KNN_KERNEL`); the other path,
+//! row blocks of the Gram matrix from one sgemm each, scanned after it, remains as a choice.
 
 use rayon::prelude::*;
 
@@ -14,6 +15,92 @@ mod fused;
 /// Rows of the Gram matrix a task computes: enough for the sgemm to run near peak, few enough that
 /// the block (`ROW_BLOCK * n` floats, 1 MiB at n = 4096) stays in L2 for the selection after it.
 const ROW_BLOCK: usize = 64;
+
+/// How the graphs of more than three features are computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KnnKernel {
+    /// The fused tile kernel with AVX-512F.
+    FusedAvx512,
+    /// The fused tile kernel with AVX2 and FMA.
+    FusedAvx2,
+    /// The fused tile kernel in portable Rust (vectorised for the target's baseline).
+    FusedPortable,
+    /// Row blocks of the Gram matrix by sgemm (the `gemm` crate), scanned after each block.
+    Gemm,
+}
+
+/// The environment variable that picks a [`KnnKernel`] by its [`KnnKernel::name`].
+pub const KERNEL_ENV: &str = "GIDSEG_KNN_KERNEL";
+
+impl KnnKernel {
+    pub const ALL: [KnnKernel; 4] =
+        [KnnKernel::FusedAvx512, KnnKernel::FusedAvx2, KnnKernel::FusedPortable, KnnKernel::Gemm];
+
+    /// The name benchmarks print and `GIDSEG_KNN_KERNEL` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            KnnKernel::FusedAvx512 => "fused-avx512",
+            KnnKernel::FusedAvx2 => "fused-avx2",
+            KnnKernel::FusedPortable => "fused-portable",
+            KnnKernel::Gemm => "gemm",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<KnnKernel> {
+        KnnKernel::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    fn isa(self) -> Option<fused::Isa> {
+        match self {
+            KnnKernel::FusedAvx512 => Some(fused::Isa::Avx512),
+            KnnKernel::FusedAvx2 => Some(fused::Isa::Avx2),
+            KnnKernel::FusedPortable => Some(fused::Isa::Portable),
+            KnnKernel::Gemm => None,
+        }
+    }
+
+    /// Whether this CPU runs it.
+    pub fn supported(self) -> bool {
+        self.isa().is_none_or(fused::Isa::supported)
+    }
+
+    /// The fastest kernel this CPU runs: the fused one with the widest vectors it has.
+    pub fn detect() -> KnnKernel {
+        [KnnKernel::FusedAvx512, KnnKernel::FusedAvx2]
+            .into_iter()
+            .find(|k| k.supported())
+            .unwrap_or(KnnKernel::FusedPortable)
+    }
+
+    /// The kernel every graph uses: `GIDSEG_KNN_KERNEL` where it names one this CPU runs (else a
+    /// warning and [`KnnKernel::detect`]), chosen once per process.
+    pub fn active() -> KnnKernel {
+        static ACTIVE: std::sync::OnceLock<KnnKernel> = std::sync::OnceLock::new();
+        *ACTIVE.get_or_init(|| {
+            let Ok(name) = std::env::var(KERNEL_ENV) else { return KnnKernel::detect() };
+            match KnnKernel::from_name(name.trim()) {
+                Some(k) if k.supported() => k,
+                Some(k) => {
+                    tracing::warn!(
+                        "{KERNEL_ENV}={name}: this CPU cannot run {}; using {}",
+                        k.name(),
+                        KnnKernel::detect().name()
+                    );
+                    KnnKernel::detect()
+                }
+                None => {
+                    let names: Vec<&str> = KnnKernel::ALL.iter().map(|k| k.name()).collect();
+                    tracing::warn!(
+                        "{KERNEL_ENV}={name} is none of {}; using {}",
+                        names.join(", "),
+                        KnnKernel::detect().name()
+                    );
+                    KnnKernel::detect()
+                }
+            }
+        })
+    }
+}
 
 /// Builds the graph for `batch` elements of `n` points with `c` features each, row-major
 /// `[batch, n, c]` in `x`. Returns `[batch, n, m]` neighbour indices into the flattened
@@ -34,7 +121,7 @@ pub fn knn_graph_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize, s
     {
         return g;
     }
-    fused_with_checked_seed(x, batch, n, c, m, seed)
+    knn_graph_with(KnnKernel::active(), x, batch, n, c, m, seed)
 }
 
 /// Whether `seed` is a graph of `batch` elements of `n` points with `m` neighbours each, every index
@@ -83,24 +170,33 @@ pub fn knn_graph_spatial(x: &[f32], batch: usize, n: usize, m: usize) -> Option<
     Some(out)
 }
 
-/// [`knn_graph_seeded`] by the fused AVX-512 kernel; falls back to [`knn_graph_gemm`] on other CPUs.
+/// [`knn_graph_seeded`] without the spatial path, by [`KnnKernel::active`].
 pub fn knn_graph_fused(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
-    fused_with_checked_seed(x, batch, n, c, m, seed.filter(|s| seed_fits(s, batch, n, m)))
+    knn_graph_with(KnnKernel::active(), x, batch, n, c, m, seed)
 }
 
-/// [`knn_graph_fused`] for a seed that [`seed_fits`] (or none).
-fn fused_with_checked_seed(x: &[f32], batch: usize, n: usize, c: usize, m: usize, seed: Option<&[u32]>) -> Vec<u32> {
+/// [`knn_graph_fused`] by the given kernel; one this CPU cannot run falls back to
+/// [`KnnKernel::detect`].
+pub fn knn_graph_with(
+    kernel: KnnKernel,
+    x: &[f32],
+    batch: usize,
+    n: usize,
+    c: usize,
+    m: usize,
+    seed: Option<&[u32]>,
+) -> Vec<u32> {
+    let kernel = if kernel.supported() { kernel } else { KnnKernel::detect() };
+    let seed = seed.filter(|s| seed_fits(s, batch, n, m));
     check_shapes(x, batch, n, c, m);
-    if !fused::available() {
-        return knn_graph_gemm(x, batch, n, c, m);
-    }
+    let Some(isa) = kernel.isa() else { return knn_graph_gemm(x, batch, n, c, m) };
     let mut out = vec![0u32; batch * n * m];
     out.par_chunks_mut(n * m).enumerate().for_each(|(b, elem_out)| {
         let xb = &x[b * n * c..(b + 1) * n * c];
         let sb = seed.map(|s| &s[b * n * m..(b + 1) * n * m]);
         match sb {
-            Some(sb) => fused::element_symmetric(xb, n, c, m, (b * n) as u32, elem_out, sb),
-            None => fused::element_rows(xb, n, c, m, (b * n) as u32, elem_out),
+            Some(sb) => fused::element_symmetric(isa, xb, n, c, m, (b * n) as u32, elem_out, sb),
+            None => fused::element_rows(isa, xb, n, c, m, (b * n) as u32, elem_out),
         }
     });
     out
@@ -378,27 +474,64 @@ mod tests {
         (0..c).map(|k| (x[i * c + k] as f64 - x[j * c + k] as f64).powi(2)).sum()
     }
 
-    type GraphFn = fn(&[f32], usize, usize, usize, usize) -> Vec<u32>;
-    fn fused_unseeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
-        knn_graph_fused(x, batch, n, c, m, None)
-    }
-    /// The symmetric schedule, seeded with the sgemm path's graph of the same features.
-    fn fused_seeded(x: &[f32], batch: usize, n: usize, c: usize, m: usize) -> Vec<u32> {
-        knn_graph_fused(x, batch, n, c, m, Some(&knn_graph_gemm(x, batch, n, c, m)))
-    }
-    const PATHS: [(&str, GraphFn); 3] =
-        [("fused", fused_unseeded), ("fused-seeded", fused_seeded), ("gemm", knn_graph_gemm)];
+    type GraphFn = Box<dyn Fn(&[f32], usize, usize, usize, usize) -> Vec<u32>>;
 
-    /// Every path, the spatial one included where there are three features.
-    fn paths_for(c: usize) -> Vec<(&'static str, GraphFn)> {
-        fn spatial(x: &[f32], batch: usize, n: usize, _c: usize, m: usize) -> Vec<u32> {
-            knn_graph_spatial(x, batch, n, m).expect("finite points")
-        }
-        let mut p = PATHS.to_vec();
-        if c == 3 {
-            p.push(("spatial", spatial));
+    /// Every kernel this CPU runs, each unseeded and (the symmetric schedule) seeded with the
+    /// sgemm path's graph of the same features. A CPU without AVX-512 or AVX2 tests fewer.
+    fn kernel_paths() -> Vec<(String, GraphFn)> {
+        let mut p: Vec<(String, GraphFn)> = vec![("gemm".into(), Box::new(knn_graph_gemm))];
+        for k in KnnKernel::ALL.into_iter().filter(|k| k.supported() && *k != KnnKernel::Gemm) {
+            p.push((k.name().into(), Box::new(move |x, b, n, c, m| knn_graph_with(k, x, b, n, c, m, None))));
+            p.push((
+                format!("{}-seeded", k.name()),
+                Box::new(move |x, b, n, c, m| knn_graph_with(k, x, b, n, c, m, Some(&knn_graph_gemm(x, b, n, c, m)))),
+            ));
         }
         p
+    }
+
+    /// Every path, the spatial one included where there are three features.
+    fn paths_for(c: usize) -> Vec<(String, GraphFn)> {
+        let mut p = kernel_paths();
+        if c == 3 {
+            p.push((
+                "spatial".into(),
+                Box::new(|x, batch, n, _c, m| knn_graph_spatial(x, batch, n, m).expect("finite points")),
+            ));
+        }
+        p
+    }
+
+    #[test]
+    fn every_x86_kernel_runs_where_its_features_are_detected() {
+        assert!(KnnKernel::FusedPortable.supported() && KnnKernel::Gemm.supported());
+        assert!(KnnKernel::detect().supported());
+        for k in KnnKernel::ALL {
+            assert_eq!(KnnKernel::from_name(k.name()), Some(k));
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            assert_eq!(
+                KnnKernel::FusedAvx2.supported(),
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            );
+            assert_eq!(KnnKernel::FusedAvx512.supported(), std::is_x86_feature_detected!("avx512f"));
+            if std::is_x86_feature_detected!("avx512f") {
+                assert_eq!(KnnKernel::detect(), KnnKernel::FusedAvx512);
+            }
+        }
+    }
+
+    /// The three builds of the tile give the same graph on features whose dot products are exact
+    /// in f32 (small integers), where no rounding can break a tie differently.
+    #[test]
+    fn the_kernel_builds_agree_index_for_index_on_exact_features() {
+        let (batch, n, c, m) = (2, 211, 24, 16);
+        let x: Vec<f32> = (0..batch * n * c).map(|i| ((i * 7919) % 9) as f32 - 4.0).collect();
+        let want = knn_graph_brute_force(&x, batch, n, c, m);
+        for (name, path) in kernel_paths() {
+            assert_eq!(path(&x, batch, n, c, m), want, "{name}");
+        }
     }
 
     /// Every fast path's neighbours must be as near as brute force's, up to f32 rounding of the
@@ -452,18 +585,21 @@ mod tests {
     fn the_seed_and_the_worker_count_do_not_change_the_graph() {
         let (batch, n, c, m) = (2, 300, 16, 20);
         let x = random_features(batch, n, c, 11);
-        let plain = knn_graph_fused(&x, batch, n, c, m, None);
         let nearby: Vec<f32> = x.iter().enumerate().map(|(i, v)| v + 0.05 * ((i * 7919) % 13) as f32 / 13.0).collect();
-        let good = knn_graph_fused(&nearby, batch, n, c, m, None);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let bad: Vec<u32> = (0..batch * n * m).map(|i| (i / (n * m) * n) as u32 + rng.random_range(0..3)).collect();
         let out_of_range = vec![u32::MAX; batch * n * m];
-        for seed in [&good, &bad, &out_of_range] {
-            assert_eq!(knn_graph_fused(&x, batch, n, c, m, Some(seed)), plain);
-        }
-        for threads in [1, 3] {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            assert_eq!(pool.install(|| knn_graph_fused(&x, batch, n, c, m, Some(&good))), plain, "{threads} threads");
+        for k in KnnKernel::ALL.into_iter().filter(|k| k.supported() && *k != KnnKernel::Gemm) {
+            let graph = |x: &[f32], seed: Option<&[u32]>| knn_graph_with(k, x, batch, n, c, m, seed);
+            let plain = graph(&x, None);
+            let good = graph(&nearby, None);
+            for seed in [&good, &bad, &out_of_range] {
+                assert_eq!(graph(&x, Some(seed)), plain, "{}", k.name());
+            }
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                assert_eq!(pool.install(|| graph(&x, Some(&good))), plain, "{}, {threads} threads", k.name());
+            }
         }
     }
 
@@ -488,7 +624,7 @@ mod tests {
         let (n, c, m) = (100, 4, 10);
         let mut x = random_features(1, n, c, 3);
         x[17 * c] = f32::NAN;
-        for (name, path) in PATHS {
+        for (name, path) in kernel_paths() {
             let g = path(&x, 1, n, c, m);
             for row in 0..n {
                 let mut r = g[row * m..(row + 1) * m].to_vec();

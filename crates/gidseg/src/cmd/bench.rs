@@ -94,6 +94,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
             "predicted_voxels": p.predicted_voxels,
             "total_ms": total,
             "steps": names.iter().zip(&medians).map(|(n, v)| (n.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
+            "machine": machine_json(),
         });
         println!("{obj}");
         return Ok(());
@@ -113,6 +114,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
         println!("| {n} | {v:.1} |");
     }
     println!("| **total** | **{total:.1}** |");
+    println!("{}", machine_line());
     Ok(())
 }
 
@@ -165,6 +167,7 @@ fn network(args: NetBenchArgs, train: bool) -> Result<()> {
             "{} at N_v = {}, batch {}, {} threads: median {:.1} ms (min {:.1}; kNN graphs {:.1}) over {} runs, peak RSS {:.0} MiB",
             r.what, r.n_v, r.batch, r.threads, r.median_ms, r.min_ms, r.knn_ms, r.runs, r.peak_rss_mb
         );
+        println!("{}", machine_line());
     }
     Ok(())
 }
@@ -193,6 +196,25 @@ pub struct PreprocessBenchArgs {
     /// The yardstick script.
     #[arg(long, default_value = "../shared/bench/preprocess_ref.py")]
     pub reference: PathBuf,
+}
+
+/// The CPU and the kernel paths this run took (every speed figure names them).
+fn machine_line() -> String {
+    format!(
+        "CPU: {}; kernels: geometry {}, kNN graphs {} (GIDSEG_KNN_KERNEL picks another)",
+        gidseg_geom::bench::cpu_description(),
+        gidseg_geom::bench::widest_copy(),
+        gidseg_model::knn_graph::KnnKernel::active().name()
+    )
+}
+
+/// [`machine_line`]'s facts as JSON fields.
+fn machine_json() -> serde_json::Value {
+    json!({
+        "cpu": gidseg_geom::bench::cpu_description(),
+        "geometry_kernels": gidseg_geom::bench::widest_copy(),
+        "knn_kernel": gidseg_model::knn_graph::KnnKernel::active().name(),
+    })
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -264,6 +286,7 @@ fn preprocess(args: PreprocessBenchArgs) -> Result<()> {
             "steps": steps(first),
             "sizes": first.sizes,
             "by_threads": reports.iter().map(|r| json!({"threads": r.threads, "total_ms": r.total_ms, "steps": steps(r)})).collect::<Vec<_>>(),
+            "machine": machine_json(),
         });
         if let Some(p) = &py {
             obj["python_scipy_ms"] = json!(p);
@@ -313,5 +336,6 @@ fn preprocess(args: PreprocessBenchArgs) -> Result<()> {
         row += &format!(" **{p:.2}** | **{:.1}x** |", p / first.total_ms);
     }
     println!("{row}");
+    println!("{}", machine_line());
     Ok(())
 }
