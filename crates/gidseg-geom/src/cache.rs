@@ -38,13 +38,21 @@
 //! at the start (one preprocessing run per cache folder at a time). Units run in parallel on the
 //! current rayon pool; a unit whose source is unreadable or corrupt is reported and skipped, and
 //! its old entry is dropped from the manifest.
+//!
+//! Shards (`--shard I/N`, [`Shard`]): N jobs, each with the same units, config and cache folder,
+//! process every N-th unit each. A shard never writes `manifest.json` itself: it records its units
+//! in `manifest.part-I-of-N.json`, and whichever shard finishes last (all N parts complete) merges
+//! the parts into `manifest.json` atomically ([`merge`]; `gidseg preprocess --merge` does the same
+//! by hand). Parts stay beside the manifest, so that a rerun of one shard merges again; an
+//! unsharded run, whose manifest covers everything, removes them. A shard removes only its own
+//! units' leftover temporary files, since the other shards may be writing theirs.
 
 use crate::config::{CACHE_FORMAT_VERSION, Config};
 use crate::error::{Error, Result};
 use crate::features::Feature;
 use crate::prepare::{PreparedScan, Tiling, prepare_unit};
 use crate::sparse::write_sparse_file;
-use crate::units::{Dataset, Unit, UnitKind, schema_for};
+use crate::units::{Dataset, Shard, Unit, UnitKind, schema_for};
 use gidseg_io::LabelSchema;
 use gidseg_io::schema::IGNORE;
 use rayon::prelude::*;
@@ -115,6 +123,126 @@ impl Manifest {
     }
 }
 
+/// Where shard `shard` records its units, beside the manifest.
+pub fn part_path(dir: &Path, shard: Shard) -> PathBuf {
+    dir.join(format!("manifest.part-{}.json", shard.tag()))
+}
+
+/// One shard's record: the manifest of its own units, the units that failed (dropped from the
+/// merged manifest), and whether the shard has finished (a part written while it runs is not).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ManifestPart {
+    pub shard: Shard,
+    pub complete: bool,
+    pub failed: Vec<String>,
+    pub manifest: Manifest,
+}
+
+impl ManifestPart {
+    fn write(&self, dir: &Path) -> Result<()> {
+        let json = serde_json::to_vec_pretty(self).expect("a manifest part always serialises");
+        gidseg_io::write_atomic(&part_path(dir, self.shard), |w| w.write_all(&json))?;
+        Ok(())
+    }
+}
+
+/// The manifest parts in `dir`: (file, its part, or why it cannot be read).
+fn read_parts(dir: &Path) -> Vec<(PathBuf, std::result::Result<ManifestPart, String>)> {
+    let Ok(rd) = std::fs::read_dir(dir) else { return Vec::new() };
+    let mut parts: Vec<_> = rd
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("manifest.part-") && n.ends_with(".json"))
+        })
+        .map(|p| {
+            let part = std::fs::read(&p)
+                .map_err(|e| e.to_string())
+                .and_then(|b| serde_json::from_slice::<ManifestPart>(&b).map_err(|e| e.to_string()));
+            (p, part)
+        })
+        .collect();
+    parts.sort_by(|a, b| a.0.cmp(&b.0));
+    parts
+}
+
+/// What [`merge`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Merge {
+    /// `manifest.json` now covers the `shards` parts: `entries` units.
+    Done { shards: usize, entries: usize },
+    /// Not every part is there and complete (the reason names the first that is not).
+    Waiting(String),
+}
+
+/// Merges the complete set of manifest parts in `dir` into `manifest.json` (atomically): the
+/// manifest there (where it has the parts' config) with each part's units put in and its failed
+/// units taken out. Merging twice, or from two shards at once, writes the same manifest.
+pub fn merge(dir: &Path) -> Result<Merge> {
+    let parts = read_parts(dir);
+    let mut good = Vec::with_capacity(parts.len());
+    for (path, part) in parts {
+        match part {
+            Ok(p) => good.push(p),
+            Err(e) => return Ok(Merge::Waiting(format!("{}: {e}", path.display()))),
+        }
+    }
+    let Some(first) = good.first() else { return Ok(Merge::Waiting(format!("{}: no manifest parts", dir.display()))) };
+    let count = first.shard.count();
+    let key = |p: &ManifestPart| (p.manifest.format, p.manifest.config_hash.clone(), p.manifest.dataset);
+    for i in 1..=count {
+        let shard = Shard::new(i, count).expect("1 <= i <= count");
+        match good.iter().find(|p| p.shard == shard) {
+            None => return Ok(Merge::Waiting(format!("shard {shard} has not written its part yet"))),
+            Some(p) if !p.complete => return Ok(Merge::Waiting(format!("shard {shard} has not finished"))),
+            Some(p) if key(p) != key(first) => {
+                return Ok(Merge::Waiting(format!("shard {shard} ran with another config than shard {}", first.shard)));
+            }
+            Some(_) => {}
+        }
+    }
+    if let Some(p) = good.iter().find(|p| p.shard.count() != count) {
+        return Ok(Merge::Waiting(format!("parts of two splits ({} and {})", first.shard, p.shard)));
+    }
+    let mut manifest = Manifest { entries: BTreeMap::new(), ..first.manifest.clone() };
+    if let Some(old) = Manifest::read(dir).filter(|m| (m.format, m.config_hash.clone(), m.dataset) == key(first)) {
+        manifest.entries = old.entries;
+    }
+    for p in &good {
+        manifest.entries.extend(p.manifest.entries.iter().map(|(k, v)| (k.clone(), v.clone())));
+        for id in &p.failed {
+            manifest.entries.remove(id);
+        }
+    }
+    manifest.write(dir)?;
+    Ok(Merge::Done { shards: count, entries: manifest.entries.len() })
+}
+
+/// Removes the leftover temporary files of `path` ([`gidseg_io::atomic::temp_path`]: `NAME.PID.tmp`).
+fn remove_temporaries_of(path: &Path) {
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name().and_then(|n| n.to_str())) else { return };
+    let Ok(rd) = std::fs::read_dir(dir) else { return };
+    let prefix = format!("{name}.");
+    for e in rd.filter_map(|e| e.ok()) {
+        let n = e.file_name();
+        if n.to_str().is_some_and(|n| n.starts_with(&prefix) && n.ends_with(".tmp")) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+/// Removes the leftover temporary files of one unit's entries and exports (a shard's cleanup).
+fn remove_unit_temporaries(unit: &Unit, dataset: Dataset, out: &Path) {
+    remove_temporaries_of(&out.join(format!("{}.safetensors", unit.id)));
+    remove_temporaries_of(&out.join(export_path(dataset, &unit.id)));
+    if !matches!(unit.kind, UnitKind::Scan { .. }) {
+        // The tiles of a file: STEM/X_Y_Z.safetensors, a folder of the unit's own.
+        remove_temporaries(&out.join(&unit.id));
+    }
+}
+
 /// Where the sampled sparse annotation of a scan or file is exported (`sparse.export`).
 fn export_path(dataset: Dataset, id: &str) -> String {
     match dataset {
@@ -159,6 +287,10 @@ pub struct Summary {
     pub voxels: usize,
     pub entries: usize,
     pub seconds: f64,
+    /// The shard this run did (`units` counts its units only), and whether `manifest.json` covers
+    /// every shard now (always true without a shard).
+    pub shard: Option<Shard>,
+    pub merged: bool,
 }
 
 /// Removes temporary files a killed run left in `dir` (recursively).
@@ -258,29 +390,58 @@ fn files_current(dir: &Path, files: &[String], hash: &str, stamps: &[SourceStamp
 
 /// Runs every unit (in parallel on the current rayon pool), skipping what is current; calls
 /// `progress` after each unit. Fails only for a cache folder that cannot be written at all.
+///
+/// With `shard`, runs only that shard's units (the schema still comes from all of `units`, so
+/// every shard labels alike) and records them in its manifest part, merging the parts when it is
+/// the last to finish (see the module's notes; [`Summary::merged`]).
 pub fn run(
     units: &[Unit],
     dataset: Dataset,
     cfg: &Config,
     out: &Path,
+    shard: Option<Shard>,
     progress: &(dyn Fn(&UnitReport) + Sync),
 ) -> Result<Summary> {
     let start = Instant::now();
     std::fs::create_dir_all(out).map_err(|e| gidseg_io::Error::io(out, e))?;
-    remove_temporaries(out);
     let hash = cfg.hash();
     let schema = schema_for(dataset, cfg, units)?;
-    let old = Manifest::read(out)
-        .filter(|m| m.config_hash == hash && m.format == CACHE_FORMAT_VERSION && m.dataset == dataset);
+    let mine: Vec<&Unit> = match shard {
+        Some(s) => s.select(units).collect(),
+        None => units.iter().collect(),
+    };
+    match shard {
+        None => remove_temporaries(out),
+        Some(s) => {
+            mine.iter().for_each(|u| remove_unit_temporaries(u, dataset, out));
+            remove_temporaries_of(&part_path(out, s));
+        }
+    }
+    let matches = |m: &Manifest| m.config_hash == hash && m.format == CACHE_FORMAT_VERSION && m.dataset == dataset;
+    let mut entries = Manifest::read(out).filter(matches).map(|m| m.entries).unwrap_or_default();
+    if let Some(s) = shard {
+        // A shard knows its own units: from the merged manifest or its own earlier part.
+        let own = std::fs::read(part_path(out, s))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<ManifestPart>(&b).ok())
+            .filter(|p| matches(&p.manifest));
+        entries.extend(own.into_iter().flat_map(|p| p.manifest.entries));
+        let ids: std::collections::HashSet<&str> = mine.iter().map(|u| u.id.as_str()).collect();
+        entries.retain(|id, _| ids.contains(id.as_str()));
+    }
     let manifest = Mutex::new(Manifest {
         format: CACHE_FORMAT_VERSION,
         config_hash: hash.clone(),
         dataset,
         config: cfg.clone(),
-        entries: old.as_ref().map(|m| m.entries.clone()).unwrap_or_default(),
+        entries,
     });
+    let save = |m: Manifest, failed: Vec<String>, complete: bool| match shard {
+        None => m.write(out),
+        Some(shard) => ManifestPart { shard, complete, failed, manifest: m }.write(out),
+    };
     let last_write = Mutex::new(Instant::now());
-    let reports: Vec<UnitReport> = units
+    let reports: Vec<UnitReport> = mine
         .par_iter()
         .map(|unit| {
             let t0 = Instant::now();
@@ -313,7 +474,7 @@ pub fn run(
             let mut lw = last_write.lock().expect("write lock");
             if lw.elapsed() > Duration::from_secs(2) {
                 let m = manifest.lock().expect("manifest lock").clone();
-                if let Err(e) = m.write(out) {
+                if let Err(e) = save(m, Vec::new(), false) {
                     tracing::warn!("{e}");
                 }
                 *lw = Instant::now();
@@ -321,8 +482,26 @@ pub fn run(
             report
         })
         .collect();
-    manifest.into_inner().expect("manifest lock").write(out)?;
-    let mut s = Summary { units: units.len(), seconds: start.elapsed().as_secs_f64(), ..Default::default() };
+    let failed: Vec<String> =
+        reports.iter().filter(|r| matches!(r.outcome, Outcome::Failed(_))).map(|r| r.id.clone()).collect();
+    save(manifest.into_inner().expect("manifest lock"), failed, true)?;
+    let merged = match shard {
+        None => {
+            // This manifest covers every unit: the parts of earlier sharded runs are superseded.
+            for (p, _) in read_parts(out) {
+                let _ = std::fs::remove_file(p);
+            }
+            Merge::Done { shards: 1, entries: 0 }
+        }
+        Some(_) => merge(out)?,
+    };
+    let mut s = Summary {
+        units: mine.len(),
+        seconds: start.elapsed().as_secs_f64(),
+        shard,
+        merged: matches!(merged, Merge::Done { .. }),
+        ..Default::default()
+    };
     for r in reports {
         match r.outcome {
             Outcome::Done { points, voxels, entries } => {
@@ -440,8 +619,30 @@ fn write_entry(
         .map(|(n, d, s, b)| Ok((*n, TensorView::new(*d, s.clone(), b).map_err(|e| Error::cache(path, e.to_string()))?)))
         .collect::<Result<_>>()?;
     let data = safetensors::serialize(views, Some(meta)).map_err(|e| Error::cache(path, e.to_string()))?;
+    let data = sorted_header(data).map_err(|e| Error::cache(path, format!("re-reading the header: {e}")))?;
     gidseg_io::write_atomic(path, |w| w.write_all(&data))?;
     Ok(())
+}
+
+/// A safetensors file with its header's keys in sorted order. safetensors writes `__metadata__`
+/// in the order of a `HashMap`, which changes from process to process, so that the same entry
+/// would differ byte for byte between two runs (or two shards). The header is padded with spaces
+/// to a multiple of 8 bytes, as safetensors pads it, so the data keeps its alignment.
+fn sorted_header(data: Vec<u8>) -> std::result::Result<Vec<u8>, String> {
+    let n = data.get(..8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize).ok_or("no header")?;
+    let header = data.get(8..8 + n).ok_or("header cut short")?;
+    let mut top: BTreeMap<String, serde_json::Value> = serde_json::from_slice(header).map_err(|e| e.to_string())?;
+    if let Some(serde_json::Value::Object(meta)) = top.remove("__metadata__") {
+        let sorted: BTreeMap<String, serde_json::Value> = meta.into_iter().collect();
+        top.insert("__metadata__".into(), serde_json::to_value(sorted).map_err(|e| e.to_string())?);
+    }
+    let mut h = serde_json::to_vec(&top).map_err(|e| e.to_string())?;
+    h.resize(h.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + h.len() + data.len() - 8 - n);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&data[8 + n..]);
+    Ok(out)
 }
 
 /// A cache entry read back: one scan's or tile's prepared voxel cloud with what was stored beside.

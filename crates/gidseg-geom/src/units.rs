@@ -16,6 +16,84 @@ pub fn names_unit(name: &str, id: &str) -> bool {
     name == id || id.split_once('/').is_some_and(|(seq, _)| seq == name)
 }
 
+/// One of N parts of a run's units (`--shard I/N`, 1-based): the units at positions I-1, I-1+N,
+/// I-1+2N, ... of the run's unit list (which is sorted, so every job of a split agrees on it).
+/// Round robin rather than blocks, so that expensive neighbours (the long scans of one stretch of
+/// road, the big tiles of one town) spread over the jobs. Together the N shards hold every unit once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Shard {
+    /// 1-based, as Slurm's `SLURM_ARRAY_TASK_ID` and GNU parallel's `{#}` count.
+    index: usize,
+    count: usize,
+}
+
+impl Shard {
+    /// Shard `index` (1-based) of `count`.
+    pub fn new(index: usize, count: usize) -> std::result::Result<Shard, String> {
+        format!("{index}/{count}").parse()
+    }
+
+    pub fn index(&self) -> usize {
+        self.index
+    }
+
+    pub fn count(&self) -> usize {
+        self.count
+    }
+
+    /// Whether the unit at `position` of the run's list belongs to this shard.
+    pub fn holds(&self, position: usize) -> bool {
+        position % self.count == self.index - 1
+    }
+
+    /// The items of this shard, in order.
+    pub fn select<'a, T>(&self, items: &'a [T]) -> impl Iterator<Item = &'a T> + 'a {
+        let (skip, step) = (self.index - 1, self.count);
+        items.iter().skip(skip).step_by(step)
+    }
+
+    /// `I-of-N`, for file names.
+    pub fn tag(&self) -> String {
+        format!("{}-of-{}", self.index, self.count)
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl TryFrom<String> for Shard {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<Shard, String> {
+        s.parse()
+    }
+}
+
+impl From<Shard> for String {
+    fn from(s: Shard) -> String {
+        s.to_string()
+    }
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Shard, String> {
+        let bad = || format!("`{s}` is no shard: expected I/N with 1 <= I <= N (for example 3/8)");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) =
+            (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
 /// The datasets `gidseg preprocess` reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -386,4 +464,37 @@ pub fn schema_for(dataset: Dataset, cfg: &Config, units: &[Unit]) -> Result<Labe
         },
     };
     Ok(LabelSchema::load(&name)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Shard;
+
+    #[test]
+    fn shards_split_the_units_round_robin_and_cover_each_once() {
+        let items: Vec<usize> = (0..11).collect();
+        let parts: Vec<Vec<usize>> =
+            (1..=3).map(|i| Shard::new(i, 3).unwrap().select(&items).copied().collect()).collect();
+        assert_eq!(parts, vec![vec![0, 3, 6, 9], vec![1, 4, 7, 10], vec![2, 5, 8]]);
+        for (i, part) in parts.iter().enumerate() {
+            let shard = Shard::new(i + 1, 3).unwrap();
+            assert!(items.iter().all(|&p| shard.holds(p) == part.contains(&p)));
+        }
+        assert_eq!(Shard::new(1, 1).unwrap().select(&items).count(), 11);
+        assert_eq!(Shard::new(5, 20).unwrap().select(&items).copied().collect::<Vec<_>>(), vec![4]);
+        assert_eq!(Shard::new(12, 20).unwrap().select(&items).count(), 0);
+    }
+
+    #[test]
+    fn a_shard_reads_as_i_of_n_and_refuses_anything_else() {
+        let s: Shard = "2/8".parse().unwrap();
+        assert_eq!((s.index(), s.count(), s.to_string(), s.tag()), (2, 8, "2/8".into(), "2-of-8".into()));
+        assert_eq!(serde_json::to_string(&s).unwrap(), "\"2/8\"");
+        assert_eq!(serde_json::from_str::<Shard>("\"2/8\"").unwrap(), s);
+        for bad in ["0/4", "5/4", "1/0", "2", "a/b", "-1/4", "1/4/2", ""] {
+            let e = bad.parse::<Shard>().unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")) && e.contains("I/N"), "{bad}: {e}");
+        }
+        assert!(serde_json::from_str::<Shard>("\"3/2\"").is_err());
+    }
 }

@@ -45,7 +45,7 @@ fn write_dataset(root: &Path) -> Sequence {
 
 fn run(root: &Path, out: &Path, cfg: &Config) -> Summary {
     let units = units::discover(Dataset::SemanticKitti, root, None, cfg).unwrap();
-    cache::run(&units, Dataset::SemanticKitti, cfg, out, &|_| {}).unwrap()
+    cache::run(&units, Dataset::SemanticKitti, cfg, out, None, &|_| {}).unwrap()
 }
 
 fn single() -> Config {
@@ -91,7 +91,8 @@ fn a_rerun_skips_what_is_current_and_redoes_what_changed() {
     let mut reports = std::sync::Mutex::new(Vec::new());
     let units = units::discover(Dataset::SemanticKitti, &root, None, &other).unwrap();
     let s =
-        cache::run(&units, Dataset::SemanticKitti, &other, &out, &|r| reports.lock().unwrap().push(r.clone())).unwrap();
+        cache::run(&units, Dataset::SemanticKitti, &other, &out, None, &|r| reports.lock().unwrap().push(r.clone()))
+            .unwrap();
     assert_eq!((s.done, s.skipped), (1, 2));
     let done: Vec<String> = reports
         .get_mut()
@@ -295,7 +296,7 @@ fn a_las_tiles_own_partial_classification_is_its_sparse_labels_at_ratio_one() {
     cfg.labels.schema = Some("asprs".into());
     cfg.sparse.ratio = 1.0;
     let units = units::discover(Dataset::Las, &root, None, &cfg).unwrap();
-    let s = cache::run(&units, Dataset::Las, &cfg, &out, &|_| {}).unwrap();
+    let s = cache::run(&units, Dataset::Las, &cfg, &out, None, &|_| {}).unwrap();
     assert_eq!(s.failed.len(), 0, "{:?}", s.failed);
     let manifest = Manifest::read(&out).unwrap();
     let annotated: usize =
@@ -336,7 +337,7 @@ fn an_ign_tiles_colour_nir_and_returns_reach_its_voxels_and_read_back() {
     cfg.labels.schema = Some("asprs".into());
     cfg.accumulate.submap = [40.0, 40.0, 40.0];
     let units = units::discover(Dataset::Las, &root, None, &cfg).unwrap();
-    let s = cache::run(&units, Dataset::Las, &cfg, &out, &|_| {}).unwrap();
+    let s = cache::run(&units, Dataset::Las, &cfg, &out, None, &|_| {}).unwrap();
     assert_eq!(s.failed.len(), 0, "{:?}", s.failed);
     let manifest = Manifest::read(&out).unwrap();
     for f in &manifest.entries["t"].files {
@@ -397,4 +398,41 @@ fn a_held_out_scan_lends_no_labels_to_its_neighbours_maps() {
     // The centre's own annotation is the same either way: every target left is one it had.
     let (all, own) = (annotated(&out, 2), annotated(&out2, 2));
     assert!(own.targets.iter().zip(&all.targets).all(|(o, a)| *o == gidseg_io::schema::IGNORE || o == a));
+}
+
+/// Shards run beside each other in one folder: a shard removes the leftover temporaries of its own
+/// units only (another shard may be writing its own), records its units in its part, and the last
+/// to finish merges the parts into the manifest of one unsharded run.
+#[test]
+fn shards_clean_only_their_own_temporaries_and_the_last_merges_the_manifest() {
+    use gidseg_geom::units::Shard;
+    let cfg = single();
+    let dir = tempfile::tempdir().unwrap();
+    let (root, out, whole) = (dir.path().join("data"), dir.path().join("cache"), dir.path().join("whole"));
+    write_dataset(&root);
+    run(&root, &whole, &cfg);
+    let units = units::discover(Dataset::SemanticKitti, &root, None, &cfg).unwrap();
+    std::fs::create_dir_all(out.join("00")).unwrap();
+    // A killed writer's leftovers: scan 000000 is shard 1/2's, 000001 shard 2/2's.
+    let (tmp0, tmp1) = (out.join("00/000000.safetensors.4242.tmp"), out.join("00/000001.safetensors.4243.tmp"));
+    for t in [&tmp0, &tmp1] {
+        std::fs::write(t, b"half written").unwrap();
+    }
+    let shard = |i| Shard::new(i, 2).unwrap();
+    let s = cache::run(&units, Dataset::SemanticKitti, &cfg, &out, Some(shard(1)), &|_| {}).unwrap();
+    assert_eq!((s.units, s.done, s.merged, s.shard), (2, 2, false, Some(shard(1))), "{s:?}");
+    assert!(!tmp0.exists() && tmp1.exists(), "shard 1/2 removed only its own leftovers");
+    assert!(Manifest::read(&out).is_none(), "no manifest before every shard has finished");
+    assert_eq!(cache::merge(&out).unwrap(), cache::Merge::Waiting("shard 2/2 has not written its part yet".into()));
+    let s = cache::run(&units, Dataset::SemanticKitti, &cfg, &out, Some(shard(2)), &|_| {}).unwrap();
+    assert_eq!((s.units, s.done, s.merged), (1, 1, true), "{s:?}");
+    assert!(!tmp1.exists());
+    assert_eq!(Manifest::read(&out).unwrap(), Manifest::read(&whole).unwrap());
+    assert_eq!(cache::merge(&out).unwrap(), cache::Merge::Done { shards: 2, entries: 3 });
+    // A unit that fails in a shard is dropped from the merged manifest, as in an unsharded run.
+    std::fs::write(root.join("sequences/00/velodyne/000001.bin"), b"not a scan").unwrap();
+    let s = cache::run(&units, Dataset::SemanticKitti, &cfg, &out, Some(shard(2)), &|_| {}).unwrap();
+    assert_eq!((s.failed.len(), s.merged), (1, true), "{s:?}");
+    let m = Manifest::read(&out).unwrap();
+    assert_eq!(m.entries.keys().collect::<Vec<_>>(), vec!["00/000000", "00/000002"]);
 }

@@ -156,6 +156,7 @@ fn predict_labels_every_point_in_every_format_and_skips_what_is_current() {
     assert_eq!((report["predicted"].as_u64(), report["failed"].as_array().map(Vec::len)), (Some(1), Some(2)));
 
     predictions_in_the_input_format_copy_the_input(&data, dir.path(), ckpt);
+    shards_predict_what_one_run_predicts(&data, dir.path(), ckpt);
     a_pose_less_cloud_is_predicted_alike_wherever_its_sub_maps_start(&data, dir.path(), ckpt);
 
     // End-to-end timing on the real scan.
@@ -306,4 +307,45 @@ fn a_pose_less_cloud_is_predicted_alike_wherever_its_sub_maps_start(data: &Path,
     assert!(near_border.len() > 10_000, "{} points near a border", near_border.len());
     // The windows of the shifted cloud are the same windows one stride on: the very same labels.
     assert!(agree(&all) == 1.0 && agree(&near_border) == 1.0, "{} / {}", agree(&all), agree(&near_border));
+}
+
+/// `--shard 1/2` and `2/2` over the three scans of the sequence write the labels of one unsharded
+/// run byte for byte; the second to finish writes the whole run's report.
+fn shards_predict_what_one_run_predicts(data: &Path, dir: &Path, ckpt: &str) {
+    let root = data.join("semantickitti");
+    let (whole, sharded) = (dir.join("pred-whole"), dir.join("pred-sharded"));
+    let base = |out: &Path| {
+        ["predict", "--checkpoint", ckpt, "--input", root.to_str().unwrap(), "--sequences", "00", "--out"]
+            .into_iter()
+            .map(String::from)
+            .chain([out.to_str().unwrap().to_string()])
+            .collect::<Vec<String>>()
+    };
+    let run = |args: Vec<String>| {
+        let a: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = gidseg(&a);
+        assert!(out.status.success(), "{a:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    run(base(&whole));
+    let mut with_shard = base(&sharded);
+    with_shard.extend(["--shard".into(), "2/2".into()]);
+    run(with_shard.clone());
+    // Shard 2/2 holds the second of the three scans only; no whole report before shard 1/2 is done.
+    let part: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sharded.join("predict_report.part-2-of-2.json")).unwrap()).unwrap();
+    let ids: Vec<&str> = part["scans"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+    assert_eq!((ids, part["shard"].as_str()), (vec!["00/000001"], Some("2/2")));
+    assert!(!sharded.join("predict_report.json").exists());
+    *with_shard.last_mut().unwrap() = "1/2".into();
+    run(with_shard);
+    for scan in ["000000", "000001", "000002"] {
+        let rel = format!("sequences/00/predictions/{scan}.label");
+        let (a, b) = (std::fs::read(whole.join(&rel)).unwrap(), std::fs::read(sharded.join(&rel)).unwrap());
+        assert!(a == b, "{rel} differs between the sharded and the unsharded run");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sharded.join("predict_report.json")).unwrap()).unwrap();
+    let ids: Vec<&str> = report["scans"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+    assert_eq!(ids, vec!["00/000000", "00/000001", "00/000002"]);
+    assert_eq!((report["predicted"].as_u64(), report["shard"].as_str()), (Some(3), None));
 }

@@ -218,12 +218,14 @@ pub fn run(args: DemoArgs) -> Result<()> {
 
     stage(2, &format!("preprocessing the training streets into {}", cache.display()));
     preprocess::run(preprocess::PreprocessArgs {
-        dataset: preprocess::DatasetArg::SemanticKitti,
-        root: data.clone(),
+        dataset: Some(preprocess::DatasetArg::SemanticKitti),
+        root: Some(data.clone()),
         sequences: Some(train_seqs.clone()),
         config: Some(config_path.clone()),
         out: cache.clone(),
         jobs: None,
+        shard: None,
+        merge: false,
     })?;
     record("preprocess");
 
@@ -254,6 +256,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         seed: 0,
         threads: None,
         json: false,
+        shard: None,
     };
     let prediction = predict::predict(&pargs, false)?;
     predict::failures(&prediction)?;

@@ -326,12 +326,14 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
         Data::Folds { dataset, folds } => (*dataset, folds[cell.fold.unwrap_or(0)].train.clone(), None),
     };
     preprocess::run(preprocess::PreprocessArgs {
-        dataset,
-        root,
+        dataset: Some(dataset),
+        root: Some(root),
         sequences,
         config: Some(config_path.clone()),
         out: cache.clone(),
         jobs: None,
+        shard: None,
+        merge: false,
     })?;
     let run_dir = dir.join("run");
     let finished = train::run_to_end(train::TrainArgs {
@@ -363,6 +365,7 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             seed: 0,
             threads: None,
             json: false,
+            shard: None,
         };
         let report = predict::predict(&pargs, true)?;
         predict::failures(&report)

@@ -2,12 +2,12 @@
 //! own file convention.
 
 use anyhow::{Context, Result, bail};
-use gidseg_geom::units::{Dataset, Unit, output_path, units_for_input};
+use gidseg_geom::units::{Dataset, Shard, Unit, output_path, units_for_input};
 use gidseg_io::LabelSchema;
 use gidseg_io::schema::IGNORE;
 use gidseg_model::predict::{Coverage, Predictor, StepTimes};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime};
 
@@ -94,10 +94,16 @@ pub struct PredictArgs {
     /// Print the report as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    /// Predict only shard I of N (1-based: `--shard 3/8`): every N-th input of the sorted list, so
+    /// that N jobs with the same arguments predict everything between them into one OUT. Each
+    /// writes OUT/predict_report.part-I-of-N.json; the last to finish merges the parts into
+    /// OUT/predict_report.json.
+    #[arg(long)]
+    pub shard: Option<Shard>,
 }
 
 /// An input that could not be predicted.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FailedInput {
     pub id: String,
     pub input: PathBuf,
@@ -105,7 +111,7 @@ pub struct FailedInput {
 }
 
 /// One scan's line of the report.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ScanReport {
     pub id: String,
     pub output: PathBuf,
@@ -120,7 +126,7 @@ pub struct ScanReport {
     pub total_ms: f64,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PredictReport {
     pub checkpoint: PathBuf,
     /// The label schema of the checkpoint, which `eval` and `render` read the predictions with.
@@ -136,9 +142,62 @@ pub struct PredictReport {
     pub seconds: f64,
     /// Medians over the predicted scans, milliseconds.
     pub median_ms: StepMedians,
+    /// The shard of the inputs this report covers (none: all of them, or the merge of every shard's
+    /// report, whose `seconds` are then summed over the shards).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
-#[derive(Debug, Clone, Serialize, Default)]
+/// A shard's report, written as it finishes.
+fn part_path(out: &Path, shard: Shard) -> PathBuf {
+    out.join(format!("predict_report.part-{}.json", shard.tag()))
+}
+
+/// Medians of the step times over the predicted (not skipped) scans.
+fn step_medians(scans: &[ScanReport]) -> StepMedians {
+    let done: Vec<&ScanReport> = scans.iter().filter(|s| !s.skipped).collect();
+    if done.is_empty() {
+        return StepMedians::default();
+    }
+    let med = |f: fn(&ScanReport) -> f64| median(done.iter().map(|s| f(s)).collect());
+    StepMedians {
+        preprocess: med(|s| s.times.preprocess_ms),
+        network: med(|s| s.times.network_ms),
+        broadcast: med(|s| s.times.broadcast_ms),
+        write: med(|s| s.write_ms),
+        total: med(|s| s.total_ms),
+    }
+}
+
+/// The merged report of every shard of `count`, once all of their parts are in `out` with this
+/// checkpoint; `None` while one is missing.
+fn merge_parts(out: &Path, count: usize, checkpoint: &Path) -> Option<PredictReport> {
+    let mut parts = Vec::with_capacity(count);
+    for i in 1..=count {
+        let path = part_path(out, Shard::new(i, count).expect("1 <= i <= count"));
+        let part: PredictReport = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
+        if part.checkpoint != checkpoint {
+            return None;
+        }
+        parts.push(part);
+    }
+    let mut merged = parts[0].clone();
+    merged.shard = None;
+    for p in &parts[1..] {
+        merged.scans.extend(p.scans.iter().cloned());
+        merged.failed.extend(p.failed.iter().cloned());
+        merged.seconds += p.seconds;
+    }
+    merged.scans.sort_by(|a, b| a.id.cmp(&b.id));
+    merged.failed.sort_by(|a, b| a.id.cmp(&b.id));
+    merged.predicted = merged.scans.iter().filter(|s| !s.skipped).count();
+    merged.skipped = merged.scans.len() - merged.predicted;
+    merged.points = merged.scans.iter().filter(|s| !s.skipped).map(|s| s.points).sum();
+    merged.median_ms = step_medians(&merged.scans);
+    Some(merged)
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct StepMedians {
     pub preprocess: f64,
     pub network: f64,
@@ -275,9 +334,12 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     let mut predictor = Predictor::load(&args.checkpoint, args.schema.as_deref(), &device)?;
     predictor.passes = args.passes;
     predictor.set_crop_radius(args.crop_radius);
-    let units = units_for_input(&args.input, args.sequences.as_deref(), &predictor.config.preprocess)?;
+    let mut units = units_for_input(&args.input, args.sequences.as_deref(), &predictor.config.preprocess)?;
     if units.is_empty() {
         bail!("{}: nothing to predict", args.input.display());
+    }
+    if let Some(shard) = args.shard {
+        units = shard.select(&units).cloned().collect();
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(units.len() as u64) };
@@ -352,33 +414,36 @@ pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let done: Vec<&ScanReport> = scans.iter().filter(|s| !s.skipped).collect();
-    let med = |f: fn(&ScanReport) -> f64| median(done.iter().map(|s| f(s)).collect());
+    let predicted = scans.iter().filter(|s| !s.skipped).count();
     let report = PredictReport {
         checkpoint: args.checkpoint.clone(),
         schema: predictor.schema.name.clone(),
         coverage,
-        predicted: done.len(),
-        skipped: scans.len() - done.len(),
+        predicted,
+        skipped: scans.len() - predicted,
         failed,
-        points: done.iter().map(|s| s.points).sum(),
+        points: scans.iter().filter(|s| !s.skipped).map(|s| s.points).sum(),
         seconds: start.elapsed().as_secs_f64(),
-        median_ms: if done.is_empty() {
-            StepMedians::default()
-        } else {
-            StepMedians {
-                preprocess: med(|s| s.times.preprocess_ms),
-                network: med(|s| s.times.network_ms),
-                broadcast: med(|s| s.times.broadcast_ms),
-                write: med(|s| s.write_ms),
-                total: med(|s| s.total_ms),
-            }
-        },
+        median_ms: step_medians(&scans),
         scans,
+        shard: args.shard,
     };
-    let path = args.out.join("predict_report.json");
-    let json = serde_json::to_vec_pretty(&report)?;
-    gidseg_io::write_atomic(&path, |w| std::io::Write::write_all(w, &json))?;
+    let write = |path: &Path, report: &PredictReport| -> Result<()> {
+        let json = serde_json::to_vec_pretty(report)?;
+        gidseg_io::write_atomic(path, |w| std::io::Write::write_all(w, &json))?;
+        Ok(())
+    };
+    match args.shard {
+        None => write(&args.out.join("predict_report.json"), &report)?,
+        Some(shard) => {
+            write(&part_path(&args.out, shard), &report)?;
+            // The last shard to finish finds every part and writes the whole run's report (two
+            // finishing at once both write the same one).
+            if let Some(merged) = merge_parts(&args.out, shard.count(), &args.checkpoint) {
+                write(&args.out.join("predict_report.json"), &merged)?;
+            }
+        }
+    }
     Ok(report)
 }
 
@@ -421,6 +486,14 @@ pub fn run(args: PredictArgs) -> Result<()> {
             println!("| {name} | {v:.1} |");
         }
     }
-    println!("report: {}", args.out.join("predict_report.json").display());
+    match args.shard {
+        None => println!("report: {}", args.out.join("predict_report.json").display()),
+        Some(shard) => {
+            println!("shard {shard}'s report: {}", part_path(&args.out, shard).display());
+            if merge_parts(&args.out, shard.count(), &args.checkpoint).is_some() {
+                println!("every shard has finished: {}", args.out.join("predict_report.json").display());
+            }
+        }
+    }
     failures(&report)
 }
