@@ -93,6 +93,22 @@ impl ConfusionMatrix {
         self.ignored_truth += other.ignored_truth;
     }
 
+    /// Every count as one vector: the `[truth][prediction]` cells (the extra "no class" column
+    /// included), then the ignored ground truth. What a data-parallel run sums over its ranks.
+    pub fn raw_counts(&self) -> Vec<u64> {
+        self.counts.iter().copied().chain([self.ignored_truth]).collect()
+    }
+
+    /// The matrix of [`ConfusionMatrix::raw_counts`]; `None` for a vector of another length.
+    pub fn from_raw_counts(classes: usize, raw: &[u64]) -> Option<ConfusionMatrix> {
+        let (&ignored_truth, counts) = raw.split_last()?;
+        (counts.len() == classes * (classes + 1)).then(|| ConfusionMatrix {
+            classes,
+            counts: counts.to_vec(),
+            ignored_truth,
+        })
+    }
+
     /// Points of class `truth` predicted as `pred` (`pred == classes`: predicted as no class).
     pub fn get(&self, truth: usize, pred: usize) -> u64 {
         self.counts[self.slot(truth, pred)]
@@ -172,6 +188,21 @@ impl ConfusionMatrix {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn raw_counts_round_trip_and_sum_like_merge() {
+        let (mut a, mut b) = (ConfusionMatrix::new(3), ConfusionMatrix::new(3));
+        a.add_all(&[0, 1, 2, IGNORE, 1], &[0, 2, 2, 1, IGNORE]);
+        b.add_all(&[2, 2, 0], &[1, 2, 0]);
+        let raw = a.raw_counts();
+        assert_eq!(raw.len(), 3 * 4 + 1);
+        assert_eq!(ConfusionMatrix::from_raw_counts(3, &raw), Some(a.clone()));
+        assert_eq!(ConfusionMatrix::from_raw_counts(4, &raw), None);
+        assert_eq!(ConfusionMatrix::from_raw_counts(3, &[]), None);
+        let summed: Vec<u64> = raw.iter().zip(b.raw_counts()).map(|(x, y)| x + y).collect();
+        a.merge(&b);
+        assert_eq!(ConfusionMatrix::from_raw_counts(3, &summed), Some(a));
+    }
 
     /// A hand-made case: 3 classes, class 2 absent from the truth but predicted once, ignored truth.
     #[test]

@@ -80,7 +80,17 @@ pub fn bench_network(
         }
         let (t, k0) = (Instant::now(), crate::graph::knn_build_time());
         if train {
-            trainer.step_samples(&samples, scan.pim_dim(), scan.k, None, cfg.train.lr, &mut rng, &pools, &device)?;
+            trainer.step_samples(
+                &samples,
+                scan.pim_dim(),
+                scan.k,
+                None,
+                cfg.train.lr,
+                &mut rng,
+                &pools,
+                &device,
+                &crate::collective::Alone,
+            )?;
         } else {
             std::hint::black_box(trainer.net.forward(&input, None)?);
         }

@@ -6,6 +6,7 @@ pub mod activation;
 pub mod baselines;
 pub mod bench;
 pub mod checkpoint;
+pub mod collective;
 pub mod config;
 pub mod dataset;
 pub mod edgeconv;

@@ -28,6 +28,11 @@ impl Adam {
         Ok(Adam { config, vars, m, v, step: 0 })
     }
 
+    /// The variables it updates, by parameter name.
+    pub fn vars(&self) -> &[(String, Var)] {
+        &self.vars
+    }
+
     /// One update from the gradients in `grads`, at learning rate `lr` (the schedule's value).
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore, lr: f64) -> Result<()> {
         self.step += 1;

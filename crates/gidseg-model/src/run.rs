@@ -96,6 +96,7 @@ impl RunConfig {
             out: out.to_path_buf(),
             resume,
             device: candle_core::Device::Cpu,
+            ranks: &crate::collective::Alone,
         }
     }
 }

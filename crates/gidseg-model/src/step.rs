@@ -1,5 +1,6 @@
 //! One optimisation step of GIDSeg: L_seg + lambda_adv * L_adv for the network, then L_dis for D.
 
+use crate::collective::{Alone, Collective, holds, sum_gradients};
 use crate::dataset::{SampleRows, to_input};
 use crate::loss::{adversarial_loss, discriminator_loss, scalar, segmentation_loss};
 use crate::model::Network;
@@ -61,6 +62,12 @@ impl Trainer {
     /// One step on training samples: a single one as a batch of its own, driven by `rng`; two or
     /// more as one part a sample side by side on `pools`, each part on its own stream drawn from
     /// `rng` (so the result does not depend on the number of pools).
+    ///
+    /// With several `ranks`, every rank passes the whole batch (the same samples: they come from
+    /// the same seeded streams) and computes the parts of its own samples (round robin); the
+    /// gradients and losses are summed over the ranks before the identical update on each, so the
+    /// step is the one-process step up to the order of the float sums.
+    #[allow(clippy::too_many_arguments)]
     pub fn step_samples(
         &mut self,
         samples: &[SampleRows],
@@ -71,18 +78,27 @@ impl Trainer {
         rng: &mut ChaCha8Rng,
         pools: &[rayon::ThreadPool],
         device: &Device,
+        ranks: &dyn Collective,
     ) -> Result<Option<StepLosses>> {
-        if let [sample] = samples {
+        if let ([sample], 1) = (samples, ranks.size()) {
             let input = to_input(samples, pim_dim, k, device)?;
             return self.step(&input, &sample.targets, class_weights, lr, rng);
         }
-        let inputs = samples
+        // A lone sample is driven by `rng` itself, as above; two or more by streams drawn from it.
+        let rngs: Vec<ChaCha8Rng> = if samples.len() == 1 {
+            vec![rng.clone()]
+        } else {
+            samples.iter().map(|_| ChaCha8Rng::seed_from_u64(rng.random())).collect()
+        };
+        let totals = batch_totals(samples.iter().map(|s| &s.targets[..]), class_weights);
+        let mine: Vec<usize> = (0..samples.len()).filter(|&i| holds(ranks, i)).collect();
+        let inputs = mine
             .iter()
-            .map(|s| to_input(std::slice::from_ref(s), pim_dim, k, device))
+            .map(|&i| to_input(std::slice::from_ref(&samples[i]), pim_dim, k, device))
             .collect::<Result<Vec<_>>>()?;
-        let parts: Vec<_> = inputs.iter().zip(samples).map(|(i, s)| (i, &s.targets[..])).collect();
-        let mut rngs: Vec<ChaCha8Rng> = parts.iter().map(|_| ChaCha8Rng::seed_from_u64(rng.random())).collect();
-        self.step_parallel(&parts, class_weights, lr, &mut rngs, pools)
+        let parts: Vec<_> = inputs.iter().zip(&mine).map(|(input, &i)| (input, &samples[i].targets[..])).collect();
+        let mut my_rngs: Vec<ChaCha8Rng> = mine.iter().map(|&i| rngs[i].clone()).collect();
+        self.step_ranked(&parts, totals, class_weights, lr, &mut my_rngs, pools, ranks)
     }
 
     /// One step on a batch split into `parts` (each a NetInput and its targets): as many parts at
@@ -100,53 +116,89 @@ impl Trainer {
         rngs: &mut [ChaCha8Rng],
         pools: &[rayon::ThreadPool],
     ) -> Result<Option<StepLosses>> {
+        let totals = batch_totals(parts.iter().map(|(_, t)| *t), class_weights);
+        self.step_ranked(parts, totals, class_weights, lr, rngs, pools, &Alone)
+    }
+
+    /// [`Trainer::step_parallel`] on this rank's `parts` of a batch whose annotation weight and
+    /// points are `totals`, the gradients and losses summed over `ranks`.
+    #[allow(clippy::too_many_arguments)]
+    fn step_ranked(
+        &mut self,
+        parts: &[(&NetInput, &[u16])],
+        (total_weight, total_points): (f64, usize),
+        class_weights: Option<&[f32]>,
+        lr: f64,
+        rngs: &mut [ChaCha8Rng],
+        pools: &[rayon::ThreadPool],
+        ranks: &dyn Collective,
+    ) -> Result<Option<StepLosses>> {
         assert_eq!(parts.len(), rngs.len(), "one rng a part");
-        let weight = |t: &[u16]| -> f64 {
-            t.iter().filter(|&&c| c != IGNORE).map(|&c| class_weights.map_or(1.0, |w| w[c as usize] as f64)).sum()
-        };
-        let total_weight: f64 = parts.iter().map(|(_, t)| weight(t)).sum();
         if total_weight <= 0.0 {
             return Ok(None);
         }
-        let total_points: usize = parts.iter().map(|(_, t)| t.len()).sum();
         let (net, lambda) = (&self.net, self.lambda_adv);
         let with_disc = self.opt_disc.is_some();
         let run = |(input, targets): &(&NetInput, &[u16]), rng: &mut ChaCha8Rng| {
-            let seg_share = weight(targets) / total_weight;
+            let seg_share = annotation_weight(targets, class_weights) / total_weight;
             let point_share = targets.len() as f64 / total_points as f64;
             part_step(net, input, targets, class_weights, seg_share, point_share, lambda, with_disc, rng)
         };
         let results = side_by_side(pools, parts.iter().zip(rngs.iter_mut()).collect(), |(p, rng)| run(p, rng));
-        let mut losses =
-            StepLosses { seg: 0.0, adv: f64::NAN, dis: f64::NAN, total: 0.0, d_acc: f64::NAN, delta_abs: f64::NAN };
-        // Sums of per-part values weighted by the part's share of the points.
-        let add = |acc: &mut f64, v: Option<f64>| {
+        // Sums of per-part values (already weighted by the part's shares), and for the optional
+        // terms how many parts had them: [seg, total, adv, n, dis, n, d_acc, n, delta_abs, n].
+        let mut sums = [0f64; 10];
+        let add = |sums: &mut [f64; 10], at: usize, v: Option<f64>| {
             if let Some(v) = v {
-                *acc = if acc.is_nan() { v } else { *acc + v };
+                sums[at] += v;
+                sums[at + 1] += 1.0;
             }
         };
         let (mut net_grads, mut disc_grads) = (None::<GradStore>, None::<GradStore>);
         for r in results {
             let r = r?;
-            losses.seg += r.seg;
-            losses.total += r.total;
-            add(&mut losses.adv, r.adv);
-            add(&mut losses.dis, r.dis);
-            add(&mut losses.d_acc, r.d_acc);
-            add(&mut losses.delta_abs, r.delta_abs);
+            sums[0] += r.seg;
+            sums[1] += r.total;
+            add(&mut sums, 2, r.adv);
+            add(&mut sums, 4, r.dis);
+            add(&mut sums, 6, r.d_acc);
+            add(&mut sums, 8, r.delta_abs);
             merge(&mut net_grads, r.net_grads)?;
             if let Some(g) = r.disc_grads {
                 merge(&mut disc_grads, g)?;
             }
         }
+        ranks.sum_f64(&mut sums);
+        let optional = |at: usize| if sums[at + 1] > 0.0 { sums[at] } else { f64::NAN };
+        let losses = StepLosses {
+            seg: sums[0],
+            total: sums[1],
+            adv: optional(2),
+            dis: optional(4),
+            d_acc: optional(6),
+            delta_abs: optional(8),
+        };
+        let net_grads = sum_gradients(ranks, self.opt_net.vars(), net_grads)?;
         if let Some(g) = &net_grads {
             self.opt_net.step(g, lr)?;
         }
-        if let (Some(g), Some(opt)) = (&disc_grads, self.opt_disc.as_mut()) {
+        if let Some(opt) = self.opt_disc.as_mut()
+            && let Some(g) = &sum_gradients(ranks, opt.vars(), disc_grads)?
+        {
             opt.step(g, lr)?;
         }
         Ok(Some(losses))
     }
+}
+
+/// The annotation weight of a part's targets: its annotated points, each weighted by its class.
+fn annotation_weight(targets: &[u16], class_weights: Option<&[f32]>) -> f64 {
+    targets.iter().filter(|&&c| c != IGNORE).map(|&c| class_weights.map_or(1.0, |w| w[c as usize] as f64)).sum()
+}
+
+/// A whole batch's annotation weight and points, which every part's losses are shares of.
+fn batch_totals<'a>(targets: impl Iterator<Item = &'a [u16]>, class_weights: Option<&[f32]>) -> (f64, usize) {
+    targets.fold((0.0, 0), |(w, n), t| (w + annotation_weight(t, class_weights), n + t.len()))
 }
 
 /// Single-thread pools for [`Trainer::step_parallel`]: one a sample of a batch, at most one a thread

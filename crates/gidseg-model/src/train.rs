@@ -6,6 +6,7 @@
 //! checkpoint continues the very same loss curve.
 
 use crate::checkpoint::{self, CheckpointInfo};
+use crate::collective::{Collective, holds};
 use crate::config::ModelConfig;
 use crate::dataset::{Augment, ScanData, gather_sample};
 use crate::error::ModelError;
@@ -130,6 +131,9 @@ pub struct TrainSetup<'a> {
     pub out: PathBuf,
     pub resume: bool,
     pub device: Device,
+    /// The ranks training together ([`crate::collective::Alone`] for one process): each computes
+    /// its share of every batch and of the validation scans; rank 0 alone writes the run folder.
+    pub ranks: &'a dyn Collective,
 }
 
 /// What the loop reports as it goes (for a progress bar).
@@ -165,7 +169,8 @@ pub struct TrainSummary {
     pub seconds: f64,
 }
 
-/// Voxel-level validation over `scans`.
+/// Voxel-level validation over `scans`, each rank of `ranks` predicting its share of them (scan i
+/// with the stream of position i, whichever rank it falls to) and the counts summed over the ranks.
 pub fn validate(
     net: &Network,
     scans: &[ScanData],
@@ -173,11 +178,19 @@ pub fn validate(
     seed: u64,
     names: &[&str],
     device: &Device,
+    ranks: &dyn Collective,
 ) -> candle_core::Result<Metrics> {
     let mut cm = ConfusionMatrix::new(net.classes);
-    for (i, scan) in scans.iter().enumerate() {
+    for (i, scan) in scans.iter().enumerate().filter(|(i, _)| holds(ranks, *i)) {
         let pred = predict_voxels(net, scan, n_v, &mut stream(seed, VALIDATE, i as u64), device)?;
         cm.add_all(&scan.labels, &pred);
+    }
+    if ranks.size() > 1 {
+        // Counts are exact in f64 up to 2^53.
+        let mut counts: Vec<f64> = cm.raw_counts().into_iter().map(|c| c as f64).collect();
+        ranks.sum_f64(&mut counts);
+        let counts: Vec<u64> = counts.into_iter().map(|c| c as u64).collect();
+        cm = ConfusionMatrix::from_raw_counts(net.classes, &counts).expect("the same classes on every rank");
     }
     Ok(cm.metrics(names))
 }
@@ -276,7 +289,10 @@ pub fn train(
     let (net, params) = build_network(mcfg, classes, &setup.gammas, tcfg.seed, &setup.device)?;
     let mut trainer = Trainer::new(net, params, tcfg.adam(), tcfg.lambda_adv)?;
     let weights = class_weights(train_scans, classes, tcfg.class_weight_power);
-    let pools = crate::step::worker_pools(tcfg.batch_size)
+    let ranks = setup.ranks;
+    let writer = ranks.rank() == 0;
+    // This rank's share of a batch's samples.
+    let pools = crate::step::worker_pools(tcfg.batch_size.div_ceil(ranks.size()))
         .map_err(|e| ModelError::Config(format!("cannot start the training workers: {e}")))?;
     let rare: Vec<Vec<u32>> = train_scans.iter().map(|s| rare_voxels(s, classes, tcfg.rare_class_max)).collect();
     std::fs::create_dir_all(&setup.out).map_err(|e| gidseg_io::Error::io(&setup.out, e))?;
@@ -311,18 +327,23 @@ pub fn train(
         }
         (epoch, step, skip_in_epoch, best_miou) = (info.epoch, info.step, info.step_in_epoch, info.best_miou);
         last_metrics = info.metrics.and_then(|m| serde_json::from_value(m).ok());
-        truncate_log(&log_path, step)?;
+        if writer {
+            truncate_log(&log_path, step)?;
+        }
     } else if last_path.exists() && !setup.resume {
         return Err(ModelError::Config(format!(
             "{} already holds a run; pass --resume to continue it or choose another --out",
             setup.out.display()
         )));
-    } else {
+    } else if writer {
         // A fresh run remakes its pseudo-labels.
         let _ = std::fs::remove_file(&pseudo_path);
     }
 
     let save = |trainer: &Trainer, path: &Path, with_state: bool, info: CheckpointInfo| -> Result<(), ModelError> {
+        if !writer {
+            return Ok(());
+        }
         let mut tensors = trainer.params.tensors();
         if with_state {
             tensors.extend(trainer.opt_net.state_tensors("adam_net."));
@@ -365,7 +386,9 @@ pub fn train(
                     let mut rng = stream(tcfg.seed, PSEUDO, r as u64);
                     let round =
                         crate::pseudo::make(&trainer.net, train_scans, setup.n_v, st, r, &mut rng, &setup.device)?;
-                    round.write(&pseudo_path, train_scans)?;
+                    if writer {
+                        round.write(&pseudo_path, train_scans)?;
+                    }
                     round
                 }
                 None => {
@@ -377,7 +400,7 @@ pub fn train(
             };
             let s = round.stats(train_scans, classes);
             progress(Progress::Pseudo { epoch: r, stats: &s });
-            if epoch == r && skip_in_epoch == 0 {
+            if epoch == r && skip_in_epoch == 0 && writer {
                 append_log(&log_path, &serde_json::json!({"kind": "pseudo", "epoch": r, "step": step, "stats": s}))?;
             }
             pseudo = Some(round);
@@ -393,7 +416,12 @@ pub fn train(
             if b < skip_in_epoch {
                 continue;
             }
-            if stop.load(Ordering::SeqCst) {
+            // Every rank stops at the same step (a signal reaches the ranks at different moments).
+            let mut stopping = [stop.load(Ordering::SeqCst) as u8 as f64];
+            if ranks.size() > 1 {
+                ranks.sum_f64(&mut stopping);
+            }
+            if stopping[0] > 0.0 {
                 save(&trainer, &last_path, true, info(epoch, step, b, last_metrics.as_ref(), best_miou, &trainer))?;
                 interrupted = true;
                 break 'epochs;
@@ -414,12 +442,14 @@ pub fn train(
                 .collect();
             let lr = tcfg.lr_at(step, total_steps);
             let (pim_dim, k) = (train_scans[0].pim_dim(), train_scans[0].k);
-            let losses = trainer.step_samples(&samples, pim_dim, k, weights, lr, &mut rng, &pools, &setup.device)?;
+            let losses =
+                trainer.step_samples(&samples, pim_dim, k, weights, lr, &mut rng, &pools, &setup.device, ranks)?;
             step += 1;
             if let Some(l) = losses {
                 loss_sum += l.total;
                 loss_n += 1;
-                append_log(
+                let log = if writer { append_log } else { |_: &Path, _: &serde_json::Value| Ok(()) };
+                log(
                     &log_path,
                     &serde_json::json!({"kind": "step", "epoch": epoch, "step": step, "lr": lr, "seg": l.seg,
                         "adv": finite(l.adv), "dis": finite(l.dis), "d_acc": finite(l.d_acc), "delta_abs": finite(l.delta_abs),
@@ -431,7 +461,7 @@ pub fn train(
         skip_in_epoch = 0;
         epoch += 1;
         let metrics = if (epoch % tcfg.validate_every == 0 || epoch == tcfg.epochs) && !val_scans.is_empty() {
-            Some(validate(&trainer.net, val_scans, setup.n_v, tcfg.seed, &names, &setup.device)?)
+            Some(validate(&trainer.net, val_scans, setup.n_v, tcfg.seed, &names, &setup.device, ranks)?)
         } else {
             None
         };
@@ -443,7 +473,8 @@ pub fn train(
             }
             last_metrics = Some(m.clone());
         }
-        append_log(
+        let log = if writer { append_log } else { |_: &Path, _: &serde_json::Value| Ok(()) };
+        log(
             &log_path,
             &serde_json::json!({"kind": "epoch", "epoch": epoch, "step": step, "train_loss": finite(mean_loss),
                 "val": metrics.as_ref().map(|m| serde_json::json!({"oa": m.oa, "macc": m.macc, "miou": m.miou,

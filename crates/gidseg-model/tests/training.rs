@@ -65,6 +65,7 @@ fn setup<'a>(model: &'a ModelConfig, train: &'a TrainConfig, out: &std::path::Pa
         out: out.to_path_buf(),
         resume,
         device: Device::Cpu,
+        ranks: &gidseg_model::collective::Alone,
     }
 }
 
@@ -233,5 +234,63 @@ fn self_training_labels_half_the_unannotated_voxels_and_resumes_on_the_same_curv
     assert_eq!(curve.len(), reference.len());
     for (a, b) in curve.iter().zip(&reference) {
         assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "resumed curve {curve:?} vs {reference:?}");
+    }
+}
+
+/// The validation mIoU of each epoch in a run's log.
+fn val_mious(log: &std::path::Path) -> Vec<f64> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v["kind"] == "epoch")
+        .filter_map(|v| v["val"]["miou"].as_f64())
+        .collect()
+}
+
+/// Data parallelism: R ranks sharing each batch of B samples (B/R each) give the losses and
+/// validation of one process with batch B, up to the order of float sums; only rank 0 writes. Ranks
+/// are threads here (the same all-reduce semantics as MPI; `crates/gidseg/tests/mpi.rs` runs the
+/// real thing). Three ranks on batches of 4 give two ranks one sample and one rank two; the odd
+/// last batch of an epoch leaves a rank without a sample. The discriminator is on, as by default.
+#[test]
+fn ranks_sharing_each_batch_train_as_one_process() {
+    use gidseg_model::collective::ThreadRanks;
+    let model = small_model();
+    let tcfg = TrainConfig { epochs: 2, batch_size: 4, samples_per_scan: 3, ..Default::default() };
+    let scans = vec![toy_scan(1, 300), toy_scan(2, 300)];
+    let val = vec![toy_scan(3, 200), toy_scan(4, 200), toy_scan(5, 200)];
+    let dir = tempfile::tempdir().unwrap();
+    let stop = AtomicBool::new(false);
+    let one = dir.path().join("one");
+    train(&setup(&model, &tcfg, &one, false), &scans, &val, &stop, &mut |_| {}).unwrap();
+    let (reference, ref_val) = (losses(&one.join("log.jsonl")), val_mious(&one.join("log.jsonl")));
+    assert_eq!((reference.len(), ref_val.len()), (4, 2), "6 samples an epoch in batches of 4 and 2");
+    for size in [2, 3] {
+        let group = ThreadRanks::group(size);
+        let outs: Vec<std::path::PathBuf> = (0..size).map(|r| dir.path().join(format!("ranks{size}-{r}"))).collect();
+        std::thread::scope(|s| {
+            for (ranks, out) in group.iter().zip(&outs) {
+                let (model, tcfg, scans, val, stop) = (&model, &tcfg, &scans, &val, &stop);
+                s.spawn(move || {
+                    let setup = TrainSetup { ranks, ..setup(model, tcfg, out, false) };
+                    let summary = train(&setup, scans, val, stop, &mut |_| {}).unwrap();
+                    assert_eq!(summary.steps, 4);
+                });
+            }
+        });
+        let log = outs[0].join("log.jsonl");
+        let (curve, curve_val) = (losses(&log), val_mious(&log));
+        for (a, b) in curve.iter().zip(&reference) {
+            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{size} ranks: {curve:?} vs {reference:?}");
+        }
+        assert_eq!(curve.len(), reference.len());
+        for (a, b) in curve_val.iter().zip(&ref_val) {
+            assert!((a - b).abs() <= 1e-3, "{size} ranks: validation {curve_val:?} vs {ref_val:?}");
+        }
+        assert!(outs[0].join("best.safetensors").is_file() && outs[0].join("last.safetensors").is_file());
+        for out in &outs[1..] {
+            assert!(!out.join("log.jsonl").exists() && !out.join("last.safetensors").exists(), "only rank 0 writes");
+        }
     }
 }

@@ -1,6 +1,7 @@
 //! The `gidseg` command line: thin subcommands that parse arguments and call the library crates.
 
 mod cmd;
+mod ranks;
 
 /// mimalloc keeps freed blocks for reuse: glibc hands large buffers back to the kernel on every
 /// free, and each unmapping interrupts the other training worker's core (a TLB shootdown).

@@ -88,19 +88,7 @@ fn training_says_what_it_cannot_do_and_why() {
     )
     .unwrap();
     let (config, cache) = (config.to_str().unwrap(), dir.path().join("cache"));
-    let root = data.join("semantickitti");
-    let pre = gidseg(&[
-        "preprocess",
-        "--dataset",
-        "semantic-kitti",
-        "--root",
-        root.to_str().unwrap(),
-        "--config",
-        config,
-        "--out",
-        cache.to_str().unwrap(),
-    ]);
-    assert!(pre.status.success(), "{}", String::from_utf8_lossy(&pre.stderr));
+    preprocess_kitti(&data.join("semantickitti"), config, &cache);
     let out =
         gidseg(&["train", "--config", config, "--cache", cache.to_str().unwrap(), "--out", s(&dir.path().join("run"))]);
     let stderr = String::from_utf8_lossy(&out.stderr);

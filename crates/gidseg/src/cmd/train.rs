@@ -25,7 +25,8 @@ pub struct TrainArgs {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
-    /// Worker threads (default: every core).
+    /// Worker threads (default: every core; under `mpirun`, the cores divided among the ranks of
+    /// this machine).
     #[arg(long)]
     pub threads: Option<usize>,
 }
@@ -150,12 +151,24 @@ fn interrupt_flag() -> Result<Arc<AtomicBool>> {
     Ok(FLAG.get_or_init(|| flag).clone())
 }
 
-pub fn run(args: TrainArgs) -> Result<()> {
-    run_to_end(args).map(|_| ())
+/// `gidseg train`: alone, or as one rank of `mpirun -n R gidseg train ...` (the `mpi` feature).
+pub fn run(mut args: TrainArgs) -> Result<()> {
+    let ranks = crate::ranks::ranks()?;
+    if ranks.size() > 1 {
+        args.threads = args.threads.or_else(crate::ranks::default_threads);
+    }
+    train_with(args, ranks.as_ref()).map(|_| ())
 }
 
-/// Trains as `gidseg train` does; returns false where Ctrl-C stopped the run (its checkpoint saved).
+/// Trains as `gidseg train` does in one process; returns false where Ctrl-C stopped the run (its
+/// checkpoint saved).
 pub fn run_to_end(args: TrainArgs) -> Result<bool> {
+    train_with(args, &gidseg_model::collective::Alone)
+}
+
+/// Trains as one of `ranks`; only rank 0 writes the run folder and reports.
+fn train_with(args: TrainArgs, ranks: &dyn gidseg_model::collective::Collective) -> Result<bool> {
+    let lead = ranks.rank() == 0;
     let cfg = match &args.config {
         Some(p) => RunConfig::load(p).map_err(anyhow::Error::msg)?,
         None => {
@@ -168,29 +181,45 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global().ok();
     }
     let (train_set, val_set, schema) = load_cache(&args.cache, &cfg)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let config_path = args.out.join("config.toml");
-    gidseg_io::write_atomic(&config_path, |w| std::io::Write::write_all(w, cfg.to_toml().as_bytes()))?;
-    eprintln!(
+    if lead {
+        std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+        let config_path = args.out.join("config.toml");
+        gidseg_io::write_atomic(&config_path, |w| std::io::Write::write_all(w, cfg.to_toml().as_bytes()))?;
+    }
+    let say_lead = |line: String| {
+        if lead {
+            eprintln!("{line}")
+        }
+    };
+    if ranks.size() > 1 {
+        say_lead(format!(
+            "{} ranks, {} thread(s) each: each batch of {} samples split over the ranks",
+            ranks.size(),
+            rayon::current_num_threads(),
+            cfg.train.batch_size
+        ));
+    }
+    say_lead(format!(
         "training on {} entries ({} annotated voxels), validating on {}; classes: {}",
         train_set.len(),
         train_set.iter().map(|e| e.scan.annotated()).sum::<usize>(),
         val_set.len(),
         schema.class_names().join(", ")
-    );
+    ));
     let unscored = unscored_classes(&val_set, &schema.class_names());
     if !val_set.is_empty() && !unscored.is_empty() {
-        eprintln!(
+        say_lead(format!(
             "validation cannot score {}: no voxel of the validation entries is of these classes",
             unscored.join(", ")
-        );
+        ));
     }
     let stop = interrupt_flag()?;
     stop.store(false, Ordering::SeqCst);
-    let setup = cfg.train_setup(&schema.class_names(), &args.out, args.resume);
+    let setup =
+        gidseg_model::train::TrainSetup { ranks, ..cfg.train_setup(&schema.class_names(), &args.out, args.resume) };
     let train_scans: Vec<_> = train_set.into_iter().map(|e| e.scan).collect();
     let val_scans: Vec<_> = val_set.into_iter().map(|e| e.scan).collect();
-    let bar = ProgressBar::new(0);
+    let bar = if lead { ProgressBar::new(0) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template(
             "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} steps, {per_sec}, ETA {eta} {msg}",
@@ -198,7 +227,11 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
         .expect("a valid template"),
     );
     // A hidden bar (no terminal: a log, CI) prints nothing, but the epochs belong in the log.
-    let say = |line: String| if bar.is_hidden() { println!("{line}") } else { bar.println(line) };
+    let say = |line: String| match (lead, bar.is_hidden()) {
+        (false, _) => {}
+        (true, true) => println!("{line}"),
+        (true, false) => bar.println(line),
+    };
     let summary = train(&setup, &train_scans, &val_scans, &stop, &mut |p| match p {
         Progress::Start { total_steps, done_steps } => {
             bar.set_length(total_steps);
@@ -217,6 +250,9 @@ pub fn run_to_end(args: TrainArgs) -> Result<bool> {
     });
     bar.finish_and_clear();
     let summary = summary?;
+    if !lead {
+        return Ok(!summary.interrupted);
+    }
     if summary.interrupted {
         println!("interrupted after {} steps; checkpoint saved, continue with --resume", summary.steps);
     } else {

@@ -37,3 +37,19 @@ pub fn expect_clean_error(args: &[&str], needle: &str) -> String {
     assert_eq!(stderr.trim_end().lines().filter(|l| l.starts_with("error:")).count(), 1, "{stderr}");
     stderr
 }
+
+/// `gidseg preprocess` of the SemanticKITTI root `root` with `config` into `out`; expects success.
+pub fn preprocess_kitti(root: &std::path::Path, config: &str, out: &std::path::Path) {
+    let o = gidseg(&[
+        "preprocess",
+        "--dataset",
+        "semantic-kitti",
+        "--root",
+        root.to_str().unwrap(),
+        "--config",
+        config,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "preprocess {}: {}", root.display(), String::from_utf8_lossy(&o.stderr));
+}
