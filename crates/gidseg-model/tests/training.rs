@@ -294,3 +294,50 @@ fn ranks_sharing_each_batch_train_as_one_process() {
         }
     }
 }
+
+/// A stop signal that reaches one rank only stops every rank at the same step; rank 0 saves the
+/// checkpoint, and a resumed run of the ranks ends on the uninterrupted run's losses.
+#[test]
+fn a_stop_on_one_rank_stops_every_rank_at_the_same_step() {
+    use gidseg_model::collective::{Collective, ThreadRanks};
+    let model = small_model();
+    let tcfg = TrainConfig { epochs: 2, batch_size: 2, samples_per_scan: 3, ..Default::default() };
+    let scans = vec![toy_scan(1, 300), toy_scan(2, 300)];
+    let dir = tempfile::tempdir().unwrap();
+    let whole = dir.path().join("whole");
+    train(&setup(&model, &tcfg, &whole, false), &scans, &[], &AtomicBool::new(false), &mut |_| {}).unwrap();
+    let reference = losses(&whole.join("log.jsonl"));
+    let run = |resume: bool, stop_rank1_at: Option<u64>| -> Vec<u64> {
+        let group = ThreadRanks::group(2);
+        let out = dir.path().join("ranks");
+        std::thread::scope(|s| {
+            let handles: Vec<_> = group
+                .iter()
+                .map(|ranks| {
+                    let (model, tcfg, scans, out) = (&model, &tcfg, &scans, &out);
+                    s.spawn(move || {
+                        let stop = AtomicBool::new(false);
+                        let setup = TrainSetup { ranks, ..setup(model, tcfg, out, resume) };
+                        let summary = train(&setup, scans, &[], &stop, &mut |p| {
+                            if let (Progress::Step { step, .. }, Some(at)) = (p, stop_rank1_at) {
+                                if ranks.rank() == 1 && step == at {
+                                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                                }
+                            }
+                        })
+                        .unwrap();
+                        summary.steps
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    };
+    assert_eq!(run(false, Some(2)), vec![2, 2], "both ranks stopped after step 2");
+    assert_eq!(run(true, None), vec![6, 6]);
+    let curve = losses(&dir.path().join("ranks/log.jsonl"));
+    assert_eq!(curve.len(), reference.len());
+    for (a, b) in curve.iter().zip(&reference) {
+        assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{curve:?} vs {reference:?}");
+    }
+}
