@@ -319,10 +319,11 @@ fn a_stop_on_one_rank_stops_every_rank_at_the_same_step() {
                         let stop = AtomicBool::new(false);
                         let setup = TrainSetup { ranks, ..setup(model, tcfg, out, resume) };
                         let summary = train(&setup, scans, &[], &stop, &mut |p| {
-                            if let (Progress::Step { step, .. }, Some(at)) = (p, stop_rank1_at) {
-                                if ranks.rank() == 1 && step == at {
-                                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
-                                }
+                            if let (Progress::Step { step, .. }, Some(at)) = (p, stop_rank1_at)
+                                && ranks.rank() == 1
+                                && step == at
+                            {
+                                stop.store(true, std::sync::atomic::Ordering::SeqCst);
                             }
                         })
                         .unwrap();
