@@ -97,7 +97,9 @@ impl Trainer {
             .map(|&i| to_input(std::slice::from_ref(&samples[i]), pim_dim, k, device))
             .collect::<Result<Vec<_>>>()?;
         let parts: Vec<_> = inputs.iter().zip(&mine).map(|(input, &i)| (input, &samples[i].targets[..])).collect();
-        let mut my_rngs: Vec<ChaCha8Rng> = mine.iter().map(|&i| rngs[i].clone()).collect();
+        // Every rank draws every sample's stream, so that each sample gets the same one on any rank.
+        let mut my_rngs: Vec<ChaCha8Rng> =
+            rngs.into_iter().enumerate().filter(|&(i, _)| holds(ranks, i)).map(|(_, r)| r).collect();
         self.step_ranked(&parts, totals, class_weights, lr, &mut my_rngs, pools, ranks)
     }
 

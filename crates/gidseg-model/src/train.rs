@@ -299,6 +299,8 @@ pub fn train(
     let last_path = setup.out.join("last.safetensors");
     let best_path = setup.out.join("best.safetensors");
     let log_path = setup.out.join("log.jsonl");
+    // Rank 0 alone writes the log.
+    let log = |value: &serde_json::Value| if writer { append_log(&log_path, value) } else { Ok(()) };
     let pseudo_path = setup.out.join("pseudo.safetensors");
     let st = &tcfg.self_training;
     let pseudo_weights = st.enabled().then(|| st.weights(weights.as_deref(), classes));
@@ -400,8 +402,8 @@ pub fn train(
             };
             let s = round.stats(train_scans, classes);
             progress(Progress::Pseudo { epoch: r, stats: &s });
-            if epoch == r && skip_in_epoch == 0 && writer {
-                append_log(&log_path, &serde_json::json!({"kind": "pseudo", "epoch": r, "step": step, "stats": s}))?;
+            if epoch == r && skip_in_epoch == 0 {
+                log(&serde_json::json!({"kind": "pseudo", "epoch": r, "step": step, "stats": s}))?;
             }
             pseudo = Some(round);
         }
@@ -448,13 +450,9 @@ pub fn train(
             if let Some(l) = losses {
                 loss_sum += l.total;
                 loss_n += 1;
-                let log = if writer { append_log } else { |_: &Path, _: &serde_json::Value| Ok(()) };
-                log(
-                    &log_path,
-                    &serde_json::json!({"kind": "step", "epoch": epoch, "step": step, "lr": lr, "seg": l.seg,
+                log(&serde_json::json!({"kind": "step", "epoch": epoch, "step": step, "lr": lr, "seg": l.seg,
                         "adv": finite(l.adv), "dis": finite(l.dis), "d_acc": finite(l.d_acc), "delta_abs": finite(l.delta_abs),
-                        "total": l.total, "ms": t0.elapsed().as_secs_f64() * 1e3}),
-                )?;
+                        "total": l.total, "ms": t0.elapsed().as_secs_f64() * 1e3}))?;
                 progress(Progress::Step { step, losses: &l, epoch });
             }
         }
@@ -473,13 +471,9 @@ pub fn train(
             }
             last_metrics = Some(m.clone());
         }
-        let log = if writer { append_log } else { |_: &Path, _: &serde_json::Value| Ok(()) };
-        log(
-            &log_path,
-            &serde_json::json!({"kind": "epoch", "epoch": epoch, "step": step, "train_loss": finite(mean_loss),
+        log(&serde_json::json!({"kind": "epoch", "epoch": epoch, "step": step, "train_loss": finite(mean_loss),
                 "val": metrics.as_ref().map(|m| serde_json::json!({"oa": m.oa, "macc": m.macc, "miou": m.miou,
-                    "per_class": m.per_class.iter().map(|c| (c.name.clone(), c.iou)).collect::<BTreeMap<_, _>>()}))}),
-        )?;
+                    "per_class": m.per_class.iter().map(|c| (c.name.clone(), c.iou)).collect::<BTreeMap<_, _>>()}))}))?;
         save(
             &trainer,
             &last_path,
