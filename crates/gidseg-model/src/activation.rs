@@ -14,7 +14,7 @@ const CHUNK: usize = 1 << 15;
 /// `x` where `x > 0`, else `slope * x`; differentiable in `x` (gradient 1 above 0, `slope` at and below).
 /// On the CPU the fused op; elsewhere candle's own composite.
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
-    if x.device().is_cpu() && matches!(x.dtype(), DType::F32 | DType::F64) {
+    if crate::device::fused_ops(x.device()) && matches!(x.dtype(), DType::F32 | DType::F64) {
         x.contiguous()?.apply_op1(LeakyRelu { slope })
     } else {
         candle_nn::ops::leaky_relu(x, slope)

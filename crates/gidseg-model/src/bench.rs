@@ -25,9 +25,12 @@ pub struct NetBench {
     pub knn_ms: f64,
     /// Peak resident set size of the process over the measured runs, MiB (Linux; 0 elsewhere).
     pub peak_rss_mb: f64,
-    /// The CPU ([`gidseg_geom::bench::cpu_description`]) and the kNN kernel the graphs took.
+    /// The CPU ([`gidseg_geom::bench::cpu_description`]) and the kNN kernel the graphs took (`tensor`
+    /// on a GPU: [`crate::knn_graph::knn_graph_tensor`]).
     pub cpu: String,
     pub knn_kernel: String,
+    /// `cpu` or `cuda:N`.
+    pub device: String,
 }
 
 /// Peak RSS in MiB from /proc (VmHWM); 0 where unavailable.
@@ -52,10 +55,10 @@ pub fn bench_network(
     batch: usize,
     runs: usize,
     train: bool,
+    device: &Device,
 ) -> candle_core::Result<NetBench> {
-    let device = Device::Cpu;
     let n_v = cfg.preprocess.sample.n_v;
-    let (net, params) = build_network(&cfg.model, classes, &cfg.gammas(), cfg.train.seed, &device)?;
+    let (net, params) = build_network(&cfg.model, classes, &cfg.gammas(), cfg.train.seed, device)?;
     let mut trainer = Trainer::new(
         net,
         params,
@@ -69,7 +72,7 @@ pub fn bench_network(
             gather_sample(scan, &idx, &cfg.model, None)
         })
         .collect();
-    let input = to_input(&samples, scan.pim_dim(), scan.k, &device)?;
+    let input = to_input(&samples, scan.pim_dim(), scan.k, device)?;
     // Training steps run as training runs them (two or more samples: one a worker).
     let pools = crate::step::worker_pools(batch).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let mut times = Vec::with_capacity(runs);
@@ -88,12 +91,14 @@ pub fn bench_network(
                 cfg.train.lr,
                 &mut rng,
                 &pools,
-                &device,
+                device,
                 &crate::collective::Alone,
             )?;
         } else {
             std::hint::black_box(trainer.net.forward(&input, None)?);
         }
+        // A GPU runs its kernels asynchronously: a run ends when they have.
+        device.synchronize()?;
         if r > 0 {
             times.push(t.elapsed().as_secs_f64() * 1e3);
             knn.push((crate::graph::knn_build_time() - k0).as_secs_f64() * 1e3);
@@ -111,6 +116,11 @@ pub fn bench_network(
         knn_ms: gidseg_geom::bench::median(&mut knn),
         peak_rss_mb: peak_rss_mb(),
         cpu: gidseg_geom::bench::cpu_description(),
-        knn_kernel: crate::knn_graph::KnnKernel::active().name().to_string(),
+        knn_kernel: if crate::device::fused_ops(device) {
+            crate::knn_graph::KnnKernel::active().name().to_string()
+        } else {
+            "tensor".to_string()
+        },
+        device: crate::device::name(device),
     })
 }

@@ -121,7 +121,7 @@ impl CustomOp1 for GatherMax {
 /// `max_j a[graph(i, j)]` for every row i of the graph, differentiable in `a` (`[src_rows, c]`).
 /// On the CPU this is the fused op; elsewhere the same function from candle's own ops.
 pub fn gather_max(a: &Tensor, graph: &Graph) -> Result<Tensor> {
-    if a.device().is_cpu() {
+    if crate::device::fused_ops(a.device()) {
         a.contiguous()?.apply_op1(GatherMax { idx: graph.idx.clone(), m: graph.m, argmax: Mutex::new(Vec::new()) })
     } else {
         gather_max_unfused(a, graph)
@@ -142,7 +142,7 @@ pub fn gather_max_unfused(a: &Tensor, graph: &Graph) -> Result<Tensor> {
 /// gradient (LeakyReLU with a slope >= 0 keeps the sign, so the output alone says which side each
 /// element was on). Elsewhere than on the CPU, or for a negative slope, the three ops.
 pub fn gather_max_add_leaky(a: &Tensor, b: &Tensor, graph: &Graph, slope: f64) -> Result<Tensor> {
-    if a.device().is_cpu() && slope >= 0.0 {
+    if crate::device::fused_ops(a.device()) && slope >= 0.0 {
         let op = EdgeTail { idx: graph.idx.clone(), m: graph.m, slope, argmax: Mutex::new(Vec::new()) };
         a.contiguous()?.apply_op2(&b.contiguous()?, op)
     } else {

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod collective;
 pub mod config;
 pub mod dataset;
+pub mod device;
 pub mod edgeconv;
 pub mod error;
 pub mod gather_max;

@@ -338,6 +338,35 @@ mod tests {
         Trainer::new(net, params, adam, 0.1).unwrap()
     }
 
+    /// The path a GPU takes (candle's own ops for the EdgeConv tail, gather-max, LeakyReLU and the
+    /// kNN graphs) trains as the fused CPU kernels do: the same losses and weights over three steps.
+    #[test]
+    fn the_generic_ops_train_as_the_fused_kernels() {
+        let cfg =
+            ModelConfig { edge_channels: vec![8, 16], recons: vec![16, 8], seg: vec![16, 8], ..Default::default() };
+        let input = random_input(1, 300, 64, 16, 4, &Device::Cpu).unwrap();
+        let targets: Vec<u16> = (0..300).map(|i| (i % 3) as u16).collect();
+        let run = |generic: bool| {
+            let mut t = trainer(&cfg, 7);
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let mut steps = || -> Vec<f64> {
+                (0..3).map(|_| t.step(&input, &targets, None, 1e-2, &mut rng).unwrap().unwrap().total).collect()
+            };
+            let losses = if generic { crate::device::with_generic_ops(steps) } else { steps() };
+            (losses, t.params.tensors())
+        };
+        let (fused, fused_w) = run(false);
+        let (generic, generic_w) = run(true);
+        for (a, b) in fused.iter().zip(&generic) {
+            assert!((a - b).abs() < 1e-4 * a.abs().max(1.0), "losses {fused:?} vs {generic:?}");
+        }
+        assert!(fused[2] != fused[0], "the steps changed nothing");
+        for (name, w) in &fused_w {
+            let diff = scalar(&(w - &generic_w[name]).unwrap().abs().unwrap().max_all().unwrap()).unwrap();
+            assert!(diff < 1e-4, "{name}: weights differ by {diff}");
+        }
+    }
+
     #[test]
     fn the_discriminator_changes_the_recons_gradients() {
         let cfg = ModelConfig { edge_channels: vec![8, 8], recons: vec![16, 8], seg: vec![8], ..Default::default() };

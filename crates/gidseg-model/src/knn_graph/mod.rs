@@ -1,4 +1,5 @@
-//! Dynamic kNN graphs in feature space, built outside the autograd graph in plain Rust.
+//! Dynamic kNN graphs in feature space, built outside the autograd graph: plain Rust on the CPU,
+//! candle's own ops on other devices.
 //!
 //! For each of the `n` points of a batch element, the `m` nearest points (itself included, as in
 //! DGCNN) by squared Euclidean distance of their `c`-dimensional features, ranked by
@@ -6,11 +7,15 @@
 //! never exists whole. [`fused`] computes register tiles of the Gram matrix and tests them against
 //! each row's running threshold before they leave the registers, with AVX-512, AVX2 + FMA or
 //! portable code ([`KnnKernel`]: the best the CPU runs, or `GIDSEG_KNN_KERNEL`); the other path,
-//! row blocks of the Gram matrix from one sgemm each, scanned after it, remains as a choice.
+//! row blocks of the Gram matrix from one sgemm each, scanned after it, remains as a choice. On a
+//! GPU [`knn_graph_tensor`] builds the same graphs from tensor ops, so the features stay there.
 
 use rayon::prelude::*;
 
 mod fused;
+mod tensor;
+
+pub use tensor::knn_graph_tensor;
 
 /// Rows of the Gram matrix a task computes: enough for the sgemm to run near peak, few enough that
 /// the block (`ROW_BLOCK * n` floats, 1 MiB at n = 4096) stays in L2 for the selection after it.

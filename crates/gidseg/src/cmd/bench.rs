@@ -48,13 +48,17 @@ pub struct PredictBenchArgs {
     /// Print one JSON object (`total_ms`, `steps`).
     #[arg(long)]
     pub json: bool,
+    /// The device the network runs on: `cpu`, `cuda` or `cuda:N` (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// Times `Predictor::predict_unit` on one scan: read + preprocess, network, broadcast (no write).
 fn predict(args: PredictBenchArgs) -> Result<()> {
     use gidseg_model::predict::Predictor;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
-    let mut predictor = Predictor::load(&args.checkpoint, None, &candle_core::Device::Cpu)?;
+    let device = gidseg_model::device::parse(&args.device)?;
+    let mut predictor = Predictor::load(&args.checkpoint, None, &device)?;
     predictor.set_crop_radius(args.crop_radius);
     let units = gidseg_geom::units::units_for_input(&args.scan, None, &predictor.config.preprocess)?;
     let [(dataset, unit)] = &units[..] else { bail!("{}: expected one scan", args.scan.display()) };
@@ -94,7 +98,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
             "predicted_voxels": p.predicted_voxels,
             "total_ms": total,
             "steps": names.iter().zip(&medians).map(|(n, v)| (n.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
-            "machine": machine_json(),
+            "machine": machine_json(&device),
         });
         println!("{obj}");
         return Ok(());
@@ -114,7 +118,7 @@ fn predict(args: PredictBenchArgs) -> Result<()> {
         println!("| {n} | {v:.1} |");
     }
     println!("| **total** | **{total:.1}** |");
-    println!("{}", machine_line());
+    println!("{}", machine_line(&device));
     Ok(())
 }
 
@@ -138,6 +142,9 @@ pub struct NetBenchArgs {
     /// Print one JSON object (`median_ms`, `peak_rss_mb`, ...).
     #[arg(long)]
     pub json: bool,
+    /// The device the network runs on: `cpu`, `cuda` or `cuda:N` (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// Times the network on `args.scan`: a training step or a forward pass.
@@ -159,7 +166,9 @@ fn network(args: NetBenchArgs, train: bool) -> Result<()> {
     let scan = prepare(&map, &cfg.preprocess, &args.scan.display().to_string())?;
     debug_assert!(scan.targets.iter().any(|&t| t != IGNORE));
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
-    let r = pool.install(|| gidseg_model::bench::bench_network(&scan, &cfg, 6, args.batch, args.runs, train))?;
+    let device = gidseg_model::device::parse(&args.device)?;
+    let r =
+        pool.install(|| gidseg_model::bench::bench_network(&scan, &cfg, 6, args.batch, args.runs, train, &device))?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);
     } else {
@@ -167,7 +176,7 @@ fn network(args: NetBenchArgs, train: bool) -> Result<()> {
             "{} at N_v = {}, batch {}, {} threads: median {:.1} ms (min {:.1}; kNN graphs {:.1}) over {} runs, peak RSS {:.0} MiB",
             r.what, r.n_v, r.batch, r.threads, r.median_ms, r.min_ms, r.knn_ms, r.runs, r.peak_rss_mb
         );
-        println!("{}", machine_line());
+        println!("{}", machine_line(&device));
     }
     Ok(())
 }
@@ -198,22 +207,31 @@ pub struct PreprocessBenchArgs {
     pub reference: PathBuf,
 }
 
-/// The CPU and the kernel paths this run took (every speed figure names them).
-fn machine_line() -> String {
+/// The CPU, the device and the kernel paths this run took (every speed figure names them).
+fn machine_line(device: &candle_core::Device) -> String {
     format!(
-        "CPU: {}; kernels: geometry {}, kNN graphs {} (GIDSEG_KNN_KERNEL picks another)",
+        "CPU: {}; device {}; kernels: geometry {}, kNN graphs {}{}",
         gidseg_geom::bench::cpu_description(),
+        gidseg_model::device::name(device),
         gidseg_geom::bench::widest_copy(),
-        gidseg_model::knn_graph::KnnKernel::active().name()
+        knn_kernel(device),
+        if device.is_cpu() { " (GIDSEG_KNN_KERNEL picks another)" } else { "" }
     )
 }
 
+/// The kNN graphs' path on `device`: a [`gidseg_model::knn_graph::KnnKernel`] on the CPU, `tensor`
+/// (candle's own ops) elsewhere.
+fn knn_kernel(device: &candle_core::Device) -> &'static str {
+    if gidseg_model::device::fused_ops(device) { gidseg_model::knn_graph::KnnKernel::active().name() } else { "tensor" }
+}
+
 /// [`machine_line`]'s facts as JSON fields.
-fn machine_json() -> serde_json::Value {
+fn machine_json(device: &candle_core::Device) -> serde_json::Value {
     json!({
         "cpu": gidseg_geom::bench::cpu_description(),
+        "device": gidseg_model::device::name(device),
         "geometry_kernels": gidseg_geom::bench::widest_copy(),
-        "knn_kernel": gidseg_model::knn_graph::KnnKernel::active().name(),
+        "knn_kernel": knn_kernel(device),
     })
 }
 
@@ -286,7 +304,7 @@ fn preprocess(args: PreprocessBenchArgs) -> Result<()> {
             "steps": steps(first),
             "sizes": first.sizes,
             "by_threads": reports.iter().map(|r| json!({"threads": r.threads, "total_ms": r.total_ms, "steps": steps(r)})).collect::<Vec<_>>(),
-            "machine": machine_json(),
+            "machine": machine_json(&candle_core::Device::Cpu),
         });
         if let Some(p) = &py {
             obj["python_scipy_ms"] = json!(p);
@@ -336,6 +354,6 @@ fn preprocess(args: PreprocessBenchArgs) -> Result<()> {
         row += &format!(" **{p:.2}** | **{:.1}x** |", p / first.total_ms);
     }
     println!("{row}");
-    println!("{}", machine_line());
+    println!("{}", machine_line(&candle_core::Device::Cpu));
     Ok(())
 }

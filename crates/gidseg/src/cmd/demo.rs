@@ -236,6 +236,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         out: run_dir.clone(),
         resume: run_dir.join("last.safetensors").exists(),
         threads: None,
+        device: "cpu".into(),
     })?;
     record("train");
 
@@ -257,6 +258,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         threads: None,
         json: false,
         shard: None,
+        device: "cpu".into(),
     };
     let prediction = predict::predict(&pargs, false)?;
     predict::failures(&prediction)?;

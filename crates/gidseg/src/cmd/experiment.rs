@@ -342,6 +342,7 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
         out: run_dir.clone(),
         resume: run_dir.join("last.safetensors").exists(),
         threads: None,
+        device: "cpu".into(),
     })?;
     if !finished {
         bail!("interrupted while training {}; the same command resumes it", cell.name);
@@ -366,6 +367,7 @@ fn run_cell(cell: &Cell, dir: &Path, data: &Data, args: &DataArgs) -> Result<Cel
             threads: None,
             json: false,
             shard: None,
+            device: "cpu".into(),
         };
         let report = predict::predict(&pargs, true)?;
         predict::failures(&report)

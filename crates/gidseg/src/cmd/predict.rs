@@ -100,6 +100,9 @@ pub struct PredictArgs {
     /// OUT/predict_report.json.
     #[arg(long)]
     pub shard: Option<Shard>,
+    /// The device the network runs on: `cpu`, `cuda` or `cuda:N` (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// An input that could not be predicted.
@@ -330,7 +333,7 @@ fn predict_and_write(
 /// Predicts every unit of `args.input`; returns the report (also written to OUT/predict_report.json).
 pub fn predict(args: &PredictArgs, quiet: bool) -> Result<PredictReport> {
     let start = Instant::now();
-    let device = candle_core::Device::Cpu;
+    let device = gidseg_model::device::parse(&args.device)?;
     let mut predictor = Predictor::load(&args.checkpoint, args.schema.as_deref(), &device)?;
     predictor.passes = args.passes;
     predictor.set_crop_radius(args.crop_radius);

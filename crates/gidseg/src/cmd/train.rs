@@ -29,6 +29,9 @@ pub struct TrainArgs {
     /// this machine).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The device the network runs on: `cpu`, `cuda` or `cuda:N` (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 /// The cache's entries by name, split into training and validation as the config says.
@@ -215,8 +218,12 @@ fn train_with(args: TrainArgs, ranks: &dyn gidseg_model::collective::Collective)
     }
     let stop = interrupt_flag()?;
     stop.store(false, Ordering::SeqCst);
-    let setup =
-        gidseg_model::train::TrainSetup { ranks, ..cfg.train_setup(&schema.class_names(), &args.out, args.resume) };
+    let device = gidseg_model::device::parse(&args.device)?;
+    let setup = gidseg_model::train::TrainSetup {
+        ranks,
+        device,
+        ..cfg.train_setup(&schema.class_names(), &args.out, args.resume)
+    };
     let train_scans: Vec<_> = train_set.into_iter().map(|e| e.scan).collect();
     let val_scans: Vec<_> = val_set.into_iter().map(|e| e.scan).collect();
     let bar = if lead { ProgressBar::new(0) } else { ProgressBar::hidden() };
