@@ -116,11 +116,7 @@ pub fn bench_network(
         knn_ms: gidseg_geom::bench::median(&mut knn),
         peak_rss_mb: peak_rss_mb(),
         cpu: gidseg_geom::bench::cpu_description(),
-        knn_kernel: if crate::device::fused_ops(device) {
-            crate::knn_graph::KnnKernel::active().name().to_string()
-        } else {
-            "tensor".to_string()
-        },
+        knn_kernel: crate::knn_graph::path_name(device).to_string(),
         device: crate::device::name(device),
     })
 }

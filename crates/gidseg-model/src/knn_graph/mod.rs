@@ -17,6 +17,12 @@ mod tensor;
 
 pub use tensor::knn_graph_tensor;
 
+/// The path the graphs of features on `device` take, as benchmarks print it: the active
+/// [`KnnKernel`] where the fused CPU kernels run, `tensor` ([`knn_graph_tensor`]) elsewhere.
+pub fn path_name(device: &candle_core::Device) -> &'static str {
+    if crate::device::fused_ops(device) { KnnKernel::active().name() } else { "tensor" }
+}
+
 /// Rows of the Gram matrix a task computes: enough for the sgemm to run near peak, few enough that
 /// the block (`ROW_BLOCK * n` floats, 1 MiB at n = 4096) stays in L2 for the selection after it.
 const ROW_BLOCK: usize = 64;

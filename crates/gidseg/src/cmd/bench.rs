@@ -214,15 +214,9 @@ fn machine_line(device: &candle_core::Device) -> String {
         gidseg_geom::bench::cpu_description(),
         gidseg_model::device::name(device),
         gidseg_geom::bench::widest_copy(),
-        knn_kernel(device),
+        gidseg_model::knn_graph::path_name(device),
         if device.is_cpu() { " (GIDSEG_KNN_KERNEL picks another)" } else { "" }
     )
-}
-
-/// The kNN graphs' path on `device`: a [`gidseg_model::knn_graph::KnnKernel`] on the CPU, `tensor`
-/// (candle's own ops) elsewhere.
-fn knn_kernel(device: &candle_core::Device) -> &'static str {
-    if gidseg_model::device::fused_ops(device) { gidseg_model::knn_graph::KnnKernel::active().name() } else { "tensor" }
 }
 
 /// [`machine_line`]'s facts as JSON fields.
@@ -231,7 +225,7 @@ fn machine_json(device: &candle_core::Device) -> serde_json::Value {
         "cpu": gidseg_geom::bench::cpu_description(),
         "device": gidseg_model::device::name(device),
         "geometry_kernels": gidseg_geom::bench::widest_copy(),
-        "knn_kernel": knn_kernel(device),
+        "knn_kernel": gidseg_model::knn_graph::path_name(device),
     })
 }
 
