@@ -224,7 +224,9 @@ pub fn read(path: &Path) -> Result<PointCloud> {
 }
 
 /// Writes a cloud as LAS, or LAZ when the path ends in `.laz`, atomically. Labels become the
-/// classification (0 where the cloud has none); a label above 255 or a non-finite point is an error.
+/// classification (0 where the cloud has none), the cloud's colour, near infrared and returns are
+/// kept (point format 0, 2, 6, 7 or 8: the smallest that holds them); a label above 255, a return
+/// number above 15 or a non-finite point is an error.
 pub fn write(path: &Path, cloud: &PointCloud) -> Result<()> {
     let compressed = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("laz"));
     let bytes = encode(path, cloud, compressed)?;
@@ -247,14 +249,27 @@ pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u
             format!("point {i}: label {l} does not fit a LAS classification (0-255); map it to ASPRS codes first"),
         ));
     }
-    // Legacy formats hold 5-bit classes and at most u32::MAX points; anything beyond needs LAS 1.4.
-    let extended = labels.into_iter().flatten().any(|&l| l > 31) || cloud.len() as u64 > u64::from(u32::MAX);
+    let returns = cloud.returns.as_deref();
+    if let Some((i, r)) = returns.into_iter().flatten().enumerate().find(|(_, r)| r[0] > 15 || r[1] > 15) {
+        return Err(Error::format(
+            path,
+            format!("point {i}: return {} of {} does not fit LAS (return numbers 0-15)", r[0], r[1]),
+        ));
+    }
+    // Legacy formats hold 5-bit classes, 3-bit return counts, no near infrared and at most u32::MAX
+    // points, and a LAS 1.2 header counts returns 1-5 only; anything beyond needs LAS 1.4's formats 6-8.
+    let extended = labels.into_iter().flatten().any(|&l| l > 31)
+        || returns.into_iter().flatten().any(|r| r[0] > 5 || r[1] > 7)
+        || cloud.nir.is_some()
+        || cloud.len() as u64 > u64::from(u32::MAX);
     let has_colour = cloud.rgb.is_some();
-    let mut format = PointFormat::new(match (extended, has_colour) {
-        (false, false) => 0,
-        (false, true) => 2,
-        (true, false) => 6,
-        (true, true) => 7,
+    // Near infrared comes only with colour (format 8): a cloud with NIR and no colour writes black.
+    let mut format = PointFormat::new(match (extended, has_colour, cloud.nir.is_some()) {
+        (_, _, true) => 8,
+        (false, false, false) => 0,
+        (false, true, false) => 2,
+        (true, false, false) => 6,
+        (true, true, false) => 7,
     })
     .map_err(|e| las_error(path, "point format", e))?;
     format.is_compressed = compressed;
@@ -273,11 +288,13 @@ pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u
     for i in 0..cloud.len() {
         let q = |a: usize| ((f64::from(cloud.xyz[i][a]) - f64::from(bounds.min[a])) / SCALE).round() as i32;
         let class = labels.map_or(0, |l| l[i] as u8);
-        // Return 1 of 1: readers treat return number 0 as invalid.
+        // The cloud's returns as they are; return 1 of 1 where it has none (readers treat return
+        // number 0 as invalid).
+        let [number, of] = returns.map_or([1, 1], |r| r[i]);
         let (flags, scan_angle) = if extended {
-            (Flags::ThreeByte(0x11, 0, class), ScanAngle::Scaled(0))
+            (Flags::ThreeByte(number | of << 4, 0, class), ScanAngle::Scaled(0))
         } else {
-            (Flags::TwoByte(0x09, class), ScanAngle::Rank(0))
+            (Flags::TwoByte(number | of << 3, class), ScanAngle::Rank(0))
         };
         let v = cloud.intensity[i];
         let raw = las::raw::Point {
@@ -289,10 +306,11 @@ pub fn encode(path: &Path, cloud: &PointCloud, compressed: bool) -> Result<Vec<u
             scan_angle,
             gps_time: extended.then_some(0.0),
             // u8 -> u16 by * 257 spans the full 16-bit range, as the spec asks.
-            color: cloud.rgb.as_ref().map(|c| {
-                let [r, g, b] = c[i].map(|v| u16::from(v) * 257);
+            color: format.has_color.then(|| {
+                let [r, g, b] = cloud.rgb.as_ref().map_or([0; 3], |c| c[i].map(|v| u16::from(v) * 257));
                 Color::new(r, g, b)
             }),
+            nir: cloud.nir.as_ref().map(|n| u16::from(n[i]) * 257),
             ..Default::default()
         };
         raw.write_to(&mut bytes, &format).map_err(|e| las_error(path, &format!("point {i}"), e))?;
@@ -674,6 +692,42 @@ mod tests {
         let first = pts.points().next().unwrap().unwrap();
         assert_eq!((first.return_number, first.number_of_returns), (1, 1));
         assert_close(&read(&p).unwrap(), &cloud);
+    }
+
+    #[test]
+    fn near_infrared_and_returns_survive_a_fresh_write() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cloud = sample(vec![0, 1, 2, 6], true);
+        cloud.nir = Some(vec![0, 1, 128, 255]);
+        cloud.returns = Some(vec![[1, 1], [1, 3], [2, 3], [3, 3]]);
+        for name in ["n.las", "n.laz"] {
+            let p = dir.path().join(name);
+            write(&p, &cloud).unwrap();
+            assert_eq!(Reader::from_path(&p).unwrap().header().point_format().to_u8().unwrap(), 8, "{name}");
+            let back = read(&p).unwrap();
+            assert_close(&back, &cloud);
+            assert_eq!((back.nir.as_ref(), back.returns.as_ref()), (cloud.nir.as_ref(), cloud.returns.as_ref()));
+        }
+        // Returns alone fit the legacy format up to return 5 of 7; beyond, LAS 1.4.
+        let mut legacy = sample(vec![1, 2], false);
+        legacy.returns = Some(vec![[5, 7], [0, 0]]);
+        let p = dir.path().join("r.las");
+        write(&p, &legacy).unwrap();
+        assert_eq!(Reader::from_path(&p).unwrap().header().point_format().to_u8().unwrap(), 0);
+        assert_eq!(read(&p).unwrap().returns, legacy.returns);
+        legacy.returns = Some(vec![[6, 6], [9, 12]]);
+        write(&p, &legacy).unwrap();
+        assert_eq!(Reader::from_path(&p).unwrap().header().point_format().to_u8().unwrap(), 6);
+        assert_eq!(read(&p).unwrap().returns, legacy.returns);
+        // NIR without colour: format 8 with black colour.
+        let mut dark = sample(vec![1], false);
+        dark.nir = Some(vec![200]);
+        write(&p, &dark).unwrap();
+        let back = read(&p).unwrap();
+        assert_eq!((back.rgb, back.nir), (Some(vec![[0, 0, 0]]), Some(vec![200])));
+        legacy.returns = Some(vec![[16, 16], [1, 1]]);
+        let err = encode(Path::new("bad.las"), &legacy, false).unwrap_err().to_string();
+        assert!(err.contains("bad.las") && err.contains("point 0: return 16 of 16"), "{err}");
     }
 
     #[test]

@@ -66,6 +66,7 @@ def test_an_airborne_tile_keeps_its_origin_colour_and_returns(tile, tmp_path):
     back = gidseg.read(out)
     assert back.origin == c.origin and np.abs(back.xyz - c.xyz).max() <= 1e-3
     assert np.array_equal(back.labels, c.labels) and np.array_equal(back.rgb, c.rgb)
+    assert np.array_equal(back.nir, c.nir) and np.array_equal(back.returns, c.returns)
     # A copy of the source keeps every field but the labels.
     labels = np.where(c.labels == 6, 5, c.labels).astype(np.uint32)
     gidseg.write(tmp_path / "like.laz", c, labels=labels, like=tile)
