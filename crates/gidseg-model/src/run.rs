@@ -93,6 +93,7 @@ impl RunConfig {
             class_names: class_names.iter().map(|s| s.to_string()).collect(),
             gammas: self.gammas(),
             n_v: self.preprocess.sample.n_v,
+            sample: self.preprocess.sample.method,
             out: out.to_path_buf(),
             resume,
             device: candle_core::Device::Cpu,

@@ -17,7 +17,7 @@ use crate::pseudo::{PseudoLabels, SelfTraining};
 use crate::step::{StepLosses, Trainer};
 use candle_core::Device;
 use gidseg_eval::{ConfusionMatrix, Metrics};
-use gidseg_geom::sample::sample_uniform;
+use gidseg_geom::sample::{SampleMethod, sample_voxels};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -128,6 +128,8 @@ pub struct TrainSetup<'a> {
     pub class_names: Vec<String>,
     pub gammas: Vec<f64>,
     pub n_v: usize,
+    /// How each training sample of `n_v` voxels is drawn (`preprocess.sample.method`).
+    pub sample: SampleMethod,
     pub out: PathBuf,
     pub resume: bool,
     pub device: Device,
@@ -237,10 +239,17 @@ pub fn rare_voxels(scan: &ScanData, classes: usize, max: usize) -> Vec<u32> {
         .collect()
 }
 
-/// A training sample of `n_v` of `n` voxels: every voxel of `rare` (at most a quarter of the
-/// sample) and a uniform draw of the others.
-pub fn training_sample(n: usize, n_v: usize, rare: &[u32], rng: &mut ChaCha8Rng) -> Vec<u32> {
-    let mut voxel = sample_uniform(n, n_v, rng).voxel;
+/// A training sample of `n_v` of the voxels at `xyz`: every voxel of `rare` (at most a quarter of
+/// the sample) and a draw of the others by `method` (uniform, or farthest-point from a seeded start).
+pub fn training_sample(
+    method: SampleMethod,
+    xyz: &[[f32; 3]],
+    n_v: usize,
+    rare: &[u32],
+    rng: &mut ChaCha8Rng,
+) -> Vec<u32> {
+    let n = xyz.len();
+    let mut voxel = sample_voxels(method, xyz, n_v, rng).voxel;
     if rare.is_empty() {
         return voxel;
     }
@@ -469,7 +478,7 @@ pub fn train(
                     if mcfg.model.is_range() {
                         return gather_range_sample(scan, Some((&tcfg.augment, &mut rng))).map_err(ModelError::Config);
                     }
-                    let idx = voxel_order(training_sample(scan.len(), setup.n_v, &rare[s], &mut rng));
+                    let idx = voxel_order(training_sample(setup.sample, &scan.xyz, setup.n_v, &rare[s], &mut rng));
                     let mut rows = gather_sample(scan, &idx, mcfg, Some((&tcfg.augment, &mut rng)));
                     if let Some(p) = &pseudo {
                         p.fill(s, &idx, &mut rows.targets);
@@ -553,7 +562,7 @@ mod tests {
     #[test]
     fn rare_classes_are_in_every_sample() {
         let mut scan = ScanData { targets: vec![IGNORE; 1000], ..Default::default() };
-        scan.xyz = vec![[0.0; 3]; 1000];
+        scan.xyz = (0..1000).map(|i| [i as f32 * 0.2, 0.0, 0.0]).collect();
         for v in 0..300 {
             scan.targets[v] = 0; // common
         }
@@ -564,17 +573,31 @@ mod tests {
         assert_eq!(rare, vec![10, 400, 777]);
         assert!(rare_voxels(&scan, 2, 0).is_empty());
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        for _ in 0..20 {
-            let s = training_sample(1000, 100, &rare, &mut rng);
-            assert_eq!(s.len(), 100);
-            let mut sorted = s.clone();
-            sorted.sort_unstable();
-            sorted.dedup();
-            assert_eq!(sorted.len(), 100, "no voxel twice");
-            assert!(rare.iter().all(|r| s.contains(r)));
+        for method in [SampleMethod::Uniform, SampleMethod::Fps] {
+            for _ in 0..20 {
+                let s = training_sample(method, &scan.xyz, 100, &rare, &mut rng);
+                assert_eq!(s.len(), 100);
+                let mut sorted = s.clone();
+                sorted.sort_unstable();
+                sorted.dedup();
+                assert_eq!(sorted.len(), 100, "no voxel twice");
+                assert!(rare.iter().all(|r| s.contains(r)));
+            }
         }
-        // Without rare voxels the sample is the plain uniform one.
-        let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
-        assert_eq!(training_sample(1000, 100, &[], &mut a), sample_uniform(1000, 100, &mut b).voxel);
+        // Without rare voxels the sample is the plain draw of the method.
+        for method in [SampleMethod::Uniform, SampleMethod::Fps] {
+            let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
+            let plain = gidseg_geom::sample::sample_voxels(method, &scan.xyz, 100, &mut b).voxel;
+            assert_eq!(training_sample(method, &scan.xyz, 100, &[], &mut a), plain);
+        }
+        // Farthest-point samples of the 200 m line spread out: no gap between neighbours in the
+        // sample above twice the even spacing (2 m), where a uniform draw leaves gaps of several.
+        let gap = |method| {
+            let mut s = training_sample(method, &scan.xyz, 100, &[], &mut ChaCha8Rng::seed_from_u64(5));
+            s.sort_unstable();
+            s.windows(2).map(|w| w[1] - w[0]).max().unwrap()
+        };
+        assert!(gap(SampleMethod::Fps) <= 20, "{}", gap(SampleMethod::Fps));
+        assert!(gap(SampleMethod::Uniform) > 20, "{}", gap(SampleMethod::Uniform));
     }
 }

@@ -1,6 +1,7 @@
 //! The training loop end to end on a small hand-made scene: resume, checkpoints, corrupt files.
 
 use candle_core::Device;
+use gidseg_geom::sample::SampleMethod;
 use gidseg_io::schema::IGNORE;
 use gidseg_model::config::ModelConfig;
 use gidseg_model::dataset::ScanData;
@@ -62,6 +63,7 @@ fn setup<'a>(model: &'a ModelConfig, train: &'a TrainConfig, out: &std::path::Pa
         class_names: vec!["ground".into(), "wall".into(), "pole".into()],
         gammas: vec![100.0, 25.0],
         n_v: 128,
+        sample: Default::default(),
         out: out.to_path_buf(),
         resume,
         device: Device::Cpu,
@@ -133,6 +135,26 @@ fn resumed_run_continues_the_same_loss_curve_and_checkpoints_reload() {
     let pb = predict_voxels(&net_b, &val[0], 128, &mut r2, &Device::Cpu).unwrap();
     assert_eq!(pa, pb);
     assert!(full.join("best.safetensors.json").exists());
+}
+
+#[test]
+fn farthest_point_samples_train_deterministically_and_differ_from_uniform() {
+    let model = small_model();
+    let tcfg = TrainConfig { epochs: 2, batch_size: 2, samples_per_scan: 2, ..Default::default() };
+    let scans = vec![toy_scan(1, 300), toy_scan(2, 300)];
+    let val = vec![toy_scan(3, 200)];
+    let dir = tempfile::tempdir().unwrap();
+    let stop = AtomicBool::new(false);
+    let curve = |name: &str, sample| {
+        let out = dir.path().join(name);
+        let s = TrainSetup { sample, ..setup(&model, &tcfg, &out, false) };
+        train(&s, &scans, &val, &stop, &mut |_| {}).unwrap();
+        losses(&out.join("log.jsonl"))
+    };
+    let fps = curve("fps", SampleMethod::Fps);
+    assert_eq!(fps.len(), 4);
+    assert_eq!(fps, curve("fps-again", SampleMethod::Fps));
+    assert_ne!(fps, curve("uniform", SampleMethod::Uniform));
 }
 
 #[test]
