@@ -248,7 +248,8 @@ fn every_config_the_docs_name_exists_and_loads() {
         }
     }
     // And every shipped config loads, named in the docs or not; every variants file's rows apply
-    // to every run config.
+    // to every run config, but rows of range-image networks only to one with `[preprocess.range]`
+    // (training refuses them elsewhere), which at least one shipped config has.
     let configs: Vec<_> = std::fs::read_dir(root.join("configs"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -262,9 +263,21 @@ fn every_config_the_docs_name_exists_and_loads() {
     assert!(!variants.is_empty());
     for v in &variants {
         let text = std::fs::read_to_string(v).unwrap();
+        let rows: toml::Value = toml::from_str(&text).unwrap();
+        let range_rows = rows["variant"].as_array().unwrap().iter().any(|row| {
+            row.get("set")
+                .and_then(|s| s.get("model.model"))
+                .is_some_and(|m| m.clone().try_into::<gidseg_model::config::ModelKind>().is_ok_and(|k| k.is_range()))
+        });
+        let mut applied = 0;
         for base in &configs {
             let base_text = std::fs::read_to_string(base).unwrap();
+            if range_rows && gidseg_model::run::RunConfig::load(base).unwrap().preprocess.range.is_none() {
+                continue;
+            }
             gidseg_model::run::variant_configs(base, &base_text, v, &text).unwrap_or_else(|e| panic!("{e}"));
+            applied += 1;
         }
+        assert!(applied > 0, "{} applies to no shipped config", v.display());
     }
 }
