@@ -587,7 +587,7 @@ mod tests {
         // Without rare voxels the sample is the plain draw of the method.
         for method in [SampleMethod::Uniform, SampleMethod::Fps] {
             let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(9), ChaCha8Rng::seed_from_u64(9));
-            let plain = gidseg_geom::sample::sample_voxels(method, &scan.xyz, 100, &mut b).voxel;
+            let plain = sample_voxels(method, &scan.xyz, 100, &mut b).voxel;
             assert_eq!(training_sample(method, &scan.xyz, 100, &[], &mut a), plain);
         }
         // Farthest-point samples of the 200 m line spread out: no gap between neighbours in the

@@ -250,14 +250,18 @@ fn every_config_the_docs_name_exists_and_loads() {
     // And every shipped config loads, named in the docs or not; every variants file's rows apply
     // to every run config, but rows of range-image networks only to one with `[preprocess.range]`
     // (training refuses them elsewhere), which at least one shipped config has.
+    // Each config with its text and whether it has a range view.
     let configs: Vec<_> = std::fs::read_dir(root.join("configs"))
         .unwrap()
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .map(|path| {
+            let config = gidseg_model::run::RunConfig::load(&path)
+                .unwrap_or_else(|e| panic!("{} does not load: {e}", path.display()));
+            let text = std::fs::read_to_string(&path).unwrap();
+            (path, text, config.preprocess.range.is_some())
+        })
         .collect();
-    for path in &configs {
-        gidseg_model::run::RunConfig::load(path).unwrap_or_else(|e| panic!("{} does not load: {e}", path.display()));
-    }
     let variants: Vec<_> =
         std::fs::read_dir(root.join("configs/variants")).unwrap().map(|e| e.unwrap().path()).collect();
     assert!(!variants.is_empty());
@@ -270,12 +274,11 @@ fn every_config_the_docs_name_exists_and_loads() {
                 .is_some_and(|m| m.clone().try_into::<gidseg_model::config::ModelKind>().is_ok_and(|k| k.is_range()))
         });
         let mut applied = 0;
-        for base in &configs {
-            let base_text = std::fs::read_to_string(base).unwrap();
-            if range_rows && gidseg_model::run::RunConfig::load(base).unwrap().preprocess.range.is_none() {
+        for (base, base_text, has_range) in &configs {
+            if range_rows && !has_range {
                 continue;
             }
-            gidseg_model::run::variant_configs(base, &base_text, v, &text).unwrap_or_else(|e| panic!("{e}"));
+            gidseg_model::run::variant_configs(base, base_text, v, &text).unwrap_or_else(|e| panic!("{e}"));
             applied += 1;
         }
         assert!(applied > 0, "{} applies to no shipped config", v.display());
